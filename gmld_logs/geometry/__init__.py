@@ -1,0 +1,1 @@
+"""Geometry: SE(3) transforms, quaternions and pose interpolation (numpy, vectorised)."""

@@ -1,0 +1,1 @@
+"""Log readers and writers: formats registry, ROS message decoding, MCAP results writer."""
