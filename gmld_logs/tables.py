@@ -20,8 +20,12 @@ from numpy.typing import NDArray
 from gmld_logs.errors import OutputError, SchemaError
 
 _SCALARS = {
-    "string": pa.string(), "bool": pa.bool_(), "int32": pa.int32(), "int64": pa.int64(),
-    "float32": pa.float32(), "float64": pa.float64(),
+    "string": pa.string(),
+    "bool": pa.bool_(),
+    "int32": pa.int32(),
+    "int64": pa.int64(),
+    "float32": pa.float32(),
+    "float64": pa.float64(),
 }
 PARQUET_COMPRESSION = "lz4"
 
@@ -58,7 +62,8 @@ def table_schema(name: str) -> pa.Schema:
         pa.field(c["name"], parse_type(c["type"]), nullable=bool(c.get("nullable", False)))
         for c in table["columns"]
     ]
-    return pa.schema(fields, metadata={"gmld.table": name, "gmld.schema_version": str(schema_version())})
+    meta = {"gmld.table": name, "gmld.schema_version": str(schema_version())}
+    return pa.schema(fields, metadata=meta)
 
 
 def transforms_column(T: NDArray[np.float64]) -> pa.FixedSizeListArray:
@@ -106,7 +111,7 @@ def atomic_path(path: Path) -> Iterator[Path]:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     try:
         yield tmp
-        os.replace(tmp, path)
+        tmp.replace(path)
     except BaseException:
         tmp.unlink(missing_ok=True)
         raise
@@ -121,8 +126,9 @@ class TableWriter:
         self._ctx = atomic_path(path)
         self._tmp = self._ctx.__enter__()
         try:
-            self._writer = pq.ParquetWriter(self._tmp, table_schema(name),
-                                            compression=PARQUET_COMPRESSION)
+            self._writer = pq.ParquetWriter(
+                self._tmp, table_schema(name), compression=PARQUET_COMPRESSION
+            )
         except OSError as err:
             self._ctx.__exit__(type(err), err, None)
             raise OutputError(f"{path}: cannot write ({err}); check the output directory") from err

@@ -18,7 +18,7 @@ def default_information(sigma_translation: float, sigma_rotation_deg: float) -> 
 
 
 def information_from_covariance(cov: NDArray[np.float64] | None) -> NDArray[np.float64] | None:
-    """Inverse of a message covariance, or ``None`` when it is absent, zero or not positive-definite."""
+    """Inverse of a message covariance; `None` when absent, zero or not positive-definite."""
     if cov is None or not np.any(cov):
         return None
     sym = 0.5 * (cov + cov.T)
@@ -26,13 +26,14 @@ def information_from_covariance(cov: NDArray[np.float64] | None) -> NDArray[np.f
         np.linalg.cholesky(sym)
     except np.linalg.LinAlgError:
         return None
-    return np.linalg.inv(sym)
+    return np.asarray(np.linalg.inv(sym), dtype=np.float64)
 
 
-def odometry_edges(T_odom_sensor: NDArray[np.float64],
-                   covariances: list[NDArray[np.float64] | None],
-                   default_info: NDArray[np.float64]) -> tuple[NDArray[np.float64],
-                                                               NDArray[np.float64], int]:
+def odometry_edges(
+    T_odom_sensor: NDArray[np.float64],
+    covariances: list[NDArray[np.float64] | None],
+    default_info: NDArray[np.float64],
+) -> tuple[NDArray[np.float64], NDArray[np.float64], int]:
     """Between-edges over consecutive keyframes: ``(T_from_to, information, n_from_covariance)``.
 
     The information of edge i -> i+1 is the inverse of the covariance carried by the pose message
@@ -52,14 +53,21 @@ def odometry_edges(T_odom_sensor: NDArray[np.float64],
     return T_from_to, np.stack(infos), from_cov
 
 
-def g2o_edges(path: Path, n_keyframes: int) -> tuple[NDArray[np.int64], NDArray[np.int64],
-                                                       NDArray[np.float64], NDArray[np.float64]]:
+def g2o_edges(
+    path: Path, n_keyframes: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64], NDArray[np.float64]]:
     """Edges of a g2o file whose vertices are the session's keyframes in stamp order."""
     from gmld_logs.io.g2o import read_g2o
 
     graph = read_g2o(path)
     if len(graph.vertex_ids) != n_keyframes:
-        raise LogContentError(f"{path}: {len(graph.vertex_ids)} vertices but the log gave "
-                              f"{n_keyframes} keyframes; the g2o vertices must be the keyframes")
-    return (graph.indices(graph.edges_from), graph.indices(graph.edges_to), graph.T_from_to,
-            graph.information)
+        raise LogContentError(
+            f"{path}: {len(graph.vertex_ids)} vertices but the log gave "
+            f"{n_keyframes} keyframes; the g2o vertices must be the keyframes"
+        )
+    return (
+        graph.indices(graph.edges_from),
+        graph.indices(graph.edges_to),
+        graph.T_from_to,
+        graph.information,
+    )

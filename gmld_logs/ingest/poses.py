@@ -26,8 +26,9 @@ class PoseReading:
     first_error: str
 
 
-def read_poses(source: LogSource, pose_topic: str, pose_type: str,
-               tf_topics: tuple[str, ...]) -> PoseReading:
+def read_poses(
+    source: LogSource, pose_topic: str, pose_type: str, tf_topics: tuple[str, ...]
+) -> PoseReading:
     """Read the pose topic and tf topics in one pass."""
     samples: list[tuple[int, str, str, NDArray[np.float64], NDArray[np.float64] | None]] = []
     transforms: list[TransformRecord] = []
@@ -50,19 +51,26 @@ def read_poses(source: LogSource, pose_topic: str, pose_type: str,
     if pose_type == "nav_msgs/msg/Path":
         samples = last_path
     if not samples:
-        raise LogContentError(f"{source.path}: pose topic {pose_topic} has no decodable pose; "
-                              "choose another with --pose-topic")
+        raise LogContentError(
+            f"{source.path}: pose topic {pose_topic} has no decodable pose; "
+            "choose another with --pose-topic"
+        )
     return PoseReading(_track(source, pose_topic, pose_type, samples), transforms, bad, first_error)
 
 
-def _track(source: LogSource, topic: str, msgtype: str,
-           samples: list[tuple[int, str, str, NDArray[np.float64], NDArray[np.float64] | None]]
-           ) -> PoseTrack:
+def _track(
+    source: LogSource,
+    topic: str,
+    msgtype: str,
+    samples: list[tuple[int, str, str, NDArray[np.float64], NDArray[np.float64] | None]],
+) -> PoseTrack:
     stamps = np.array([s[0] for s in samples], dtype=np.int64)
     frames = tuple(sorted({s[1] for s in samples}))
     if len(frames) > 1:
-        raise LogContentError(f"{source.path}: pose topic {topic} mixes frames {', '.join(frames)}; "
-                              "ingest needs one odometry frame per session")
+        raise LogContentError(
+            f"{source.path}: pose topic {topic} mixes frames {', '.join(frames)}; "
+            "ingest needs one odometry frame per session"
+        )
     bodies = sorted({s[2] for s in samples})
     order = np.argsort(stamps, kind="stable")
     stamps = stamps[order]
@@ -71,13 +79,23 @@ def _track(source: LogSource, topic: str, msgtype: str,
     T = np.stack([samples[i][3] for i in order])
     covs = None
     if samples[0][4] is not None:
-        covs = np.stack([samples[i][4] for i in order])  # type: ignore[misc]
-    return PoseTrack(topic, msgtype, frames[0], bodies[0] if len(bodies) == 1 else "",
-                     stamps[keep], T, covs, int(np.count_nonzero(~keep)), frames)
+        covs = np.stack([samples[i][4] for i in order])
+    return PoseTrack(
+        topic,
+        msgtype,
+        frames[0],
+        bodies[0] if len(bodies) == 1 else "",
+        stamps[keep],
+        T,
+        covs,
+        int(np.count_nonzero(~keep)),
+        frames,
+    )
 
 
-def pose_at(track: PoseTrack, stamp_ns: int, tolerance_ns: int
-            ) -> tuple[int, NDArray[np.float64] | None, int]:
+def pose_at(
+    track: PoseTrack, stamp_ns: int, tolerance_ns: int
+) -> tuple[int, NDArray[np.float64] | None, int]:
     """``(status, T_frame_body, nearest sample index)`` of the pose at ``stamp_ns``.
 
     Status is ``EXACT`` for a pose with the same stamp, ``INTERPOLATED`` when both bracketing
@@ -87,10 +105,16 @@ def pose_at(track: PoseTrack, stamp_ns: int, tolerance_ns: int
     i = int(np.searchsorted(stamps, stamp_ns))
     if i < len(stamps) and stamps[i] == stamp_ns:
         return EXACT, track.T_frame_body[i], i
-    if 0 < i < len(stamps) and stamp_ns - stamps[i - 1] <= tolerance_ns \
-            and stamps[i] - stamp_ns <= tolerance_ns:
-        T = interpolate(stamps[i - 1:i + 1], track.T_frame_body[i - 1:i + 1],
-                        np.array([stamp_ns], dtype=np.int64))[0]
+    if (
+        0 < i < len(stamps)
+        and stamp_ns - stamps[i - 1] <= tolerance_ns
+        and stamps[i] - stamp_ns <= tolerance_ns
+    ):
+        T = interpolate(
+            stamps[i - 1 : i + 1],
+            track.T_frame_body[i - 1 : i + 1],
+            np.array([stamp_ns], dtype=np.int64),
+        )[0]
         nearest = i - 1 if stamp_ns - stamps[i - 1] <= stamps[i] - stamp_ns else i
         return INTERPOLATED, T, nearest
     return NO_POSE, None, -1

@@ -83,7 +83,8 @@ class _Frames:
                 raise LogContentError(
                     f"{source.path}: no tf between {body} (the poses' frame) and {sensor} (the "
                     f"clouds' frame) in the log; record the extrinsic on /tf_static, or pass "
-                    f"--pose-frame {sensor} if the poses are the sensor's")
+                    f"--pose-frame {sensor} if the poses are the sensor's"
+                )
             self.resolved[cloud_frame] = (sensor, T)
         return self.resolved[cloud_frame]
 
@@ -122,8 +123,15 @@ class _KeyframeBatch:
         self.points: list[NDArray[np.float32]] = []
         self.intensity: list[NDArray[np.float32] | None] = []
 
-    def add(self, index: int, stamp: int, frame: str, T: NDArray[np.float64],
-            points: NDArray[np.float32], intensity: NDArray[np.float32] | None) -> None:
+    def add(
+        self,
+        index: int,
+        stamp: int,
+        frame: str,
+        T: NDArray[np.float64],
+        points: NDArray[np.float32],
+        intensity: NDArray[np.float32] | None,
+    ) -> None:
         self.index.append(index)
         self.stamps.append(stamp)
         self.frames.append(frame)
@@ -132,36 +140,50 @@ class _KeyframeBatch:
         self.intensity.append(intensity)
 
     def table(self) -> pa.Table:
-        inten = pa.array([None if i is None else i for i in self.intensity],
-                         type=pa.list_(pa.float32()))
-        return pa.table({
-            "session": pa.array([self.session] * len(self.index)),
-            "keyframe": pa.array(self.index, pa.int32()),
-            "stamp_ns": pa.array(self.stamps, pa.int64()),
-            "sensor_frame": pa.array(self.frames),
-            "T_odom_sensor": transforms_column(np.stack(self.poses)),
-            "num_points": pa.array([len(p) for p in self.points], pa.int32()),
-            "points": points_column(self.points),
-            "intensity": inten,
-        })
+        inten = pa.array(
+            [None if i is None else i for i in self.intensity], type=pa.list_(pa.float32())
+        )
+        return pa.table(
+            {
+                "session": pa.array([self.session] * len(self.index)),
+                "keyframe": pa.array(self.index, pa.int32()),
+                "stamp_ns": pa.array(self.stamps, pa.int64()),
+                "sensor_frame": pa.array(self.frames),
+                "T_odom_sensor": transforms_column(np.stack(self.poses)),
+                "num_points": pa.array([len(p) for p in self.points], pa.int32()),
+                "points": points_column(self.points),
+                "intensity": inten,
+            }
+        )
 
 
-def _moved_enough(options: IngestOptions, last: NDArray[np.float64] | None,
-                  T: NDArray[np.float64]) -> bool:
+def _moved_enough(
+    options: IngestOptions, last: NDArray[np.float64] | None, T: NDArray[np.float64]
+) -> bool:
     if last is None or not options.selects_keyframes:
         return True
     step = inverse(last) @ T
-    far = options.keyframe_distance is not None and \
-        float(np.linalg.norm(step[:3, 3])) > options.keyframe_distance
-    turned = options.keyframe_angle is not None and \
-        float(np.rad2deg(rotation_angle(step))) > options.keyframe_angle
+    far = (
+        options.keyframe_distance is not None
+        and float(np.linalg.norm(step[:3, 3])) > options.keyframe_distance
+    )
+    turned = (
+        options.keyframe_angle is not None
+        and float(np.rad2deg(rotation_angle(step))) > options.keyframe_angle
+    )
     return far or turned
 
 
-def _read_keyframes(source: LogSource, session: str, topics: TopicSelection,
-                    reading: PoseReading, frames: _Frames, options: IngestOptions,
-                    writer: TableWriter, progress: Progress | None
-                    ) -> tuple[Counts, NDArray[np.float64], list[NDArray[np.float64] | None], str]:
+def _read_keyframes(
+    source: LogSource,
+    session: str,
+    topics: TopicSelection,
+    reading: PoseReading,
+    frames: _Frames,
+    options: IngestOptions,
+    writer: TableWriter,
+    progress: Progress | None,
+) -> tuple[Counts, NDArray[np.float64], list[NDArray[np.float64] | None], str]:
     counts = Counts()
     track = reading.track
     tol = round(options.pose_tolerance_s * 1e9)
@@ -224,18 +246,17 @@ def _read_keyframes(source: LogSource, session: str, topics: TopicSelection,
     return counts, stacked, covs, first_sensor
 
 
-def _check_order(source: LogSource, stamps: list[int]) -> None:
-    if any(b <= a for a, b in zip(stamps, stamps[1:], strict=False)):
-        raise LogContentError(f"{source.path}: cloud stamps are not strictly increasing in log "
-                              "order; ingest needs one cloud per stamp")
-
-
-def ingest_log(path: Path, work: Path, options: IngestOptions | None = None,
-               progress: Progress | None = None, session: str | None = None) -> SessionResult:
+def ingest_log(
+    path: Path,
+    work: Path,
+    options: IngestOptions | None = None,
+    progress: Progress | None = None,
+    session: str | None = None,
+) -> SessionResult:
     """Ingest one log into ``work``; every table of the session is written atomically."""
     options = options or IngestOptions()
-    path = Path(path).absolute()
-    session = session or session_id(path)
+    path = Path(path)
+    session = session or session_id(path.absolute())
     with open_log(path) as source:
         info = source.info()
         if info.message_count == 0:
@@ -247,7 +268,8 @@ def ingest_log(path: Path, work: Path, options: IngestOptions | None = None,
         writer = TableWriter("keyframes", kf_path.with_name(f".{kf_path.name}.partial"))
         try:
             counts, T_odom_sensor, covs, sensor = _read_keyframes(
-                source, session, topics, reading, frames, options, writer, progress)
+                source, session, topics, reading, frames, options, writer, progress
+            )
         except BaseException:
             writer.close(ok=False)
             raise
@@ -259,8 +281,19 @@ def ingest_log(path: Path, work: Path, options: IngestOptions | None = None,
         notes = _notes(reading, frames, counts)
         n_edges = _write_edges(path, work, session, options, T_odom_sensor, covs, notes)
         _write_tf(work, session, reading)
-        _write_session(work, session, path, info.format, topics, reading, frames, sensor,
-                       counts, options, notes)
+        _write_session(
+            work,
+            session,
+            path.absolute(),
+            info.format,
+            topics,
+            reading,
+            frames,
+            sensor,
+            counts,
+            options,
+            notes,
+        )
         partial.replace(kf_path)
     finally:
         partial.unlink(missing_ok=True)
@@ -269,29 +302,42 @@ def ingest_log(path: Path, work: Path, options: IngestOptions | None = None,
 
 
 def _no_keyframes_message(path: Path, topics: TopicSelection, counts: Counts) -> str:
-    why = (f"{counts.clouds_read} clouds on {topics.points_topic}: {counts.skipped_no_pose} "
-           f"without a pose on {topics.pose_topic}, {counts.skipped_undecodable} undecodable, "
-           f"{counts.skipped_empty} empty")
-    return (f"{path}: no keyframe could be made ({why}); check the topics, or widen "
-            "--pose-tolerance if clouds and poses are stamped apart")
+    why = (
+        f"{counts.clouds_read} clouds on {topics.points_topic}: {counts.skipped_no_pose} "
+        f"without a pose on {topics.pose_topic}, {counts.skipped_undecodable} undecodable, "
+        f"{counts.skipped_empty} empty"
+    )
+    return (
+        f"{path}: no keyframe could be made ({why}); check the topics, or widen "
+        "--pose-tolerance if clouds and poses are stamped apart"
+    )
 
 
 def _notes(reading: PoseReading, frames: _Frames, counts: Counts) -> list[str]:
     notes = [f"undecodable: {e}" for e in counts.first_errors[:5]]
     if reading.pose_undecodable:
-        notes.append(f"{reading.pose_undecodable} pose/tf messages undecodable, first: "
-                     f"{reading.first_error}")
+        notes.append(
+            f"{reading.pose_undecodable} pose/tf messages undecodable, first: {reading.first_error}"
+        )
     if reading.track.n_duplicates:
         notes.append(f"{reading.track.n_duplicates} pose messages repeat a stamp; first kept")
     if not frames.body:
-        notes.append(f"{reading.track.msgtype} does not name its frame: taken as the pose of the "
-                     "sensor (pass --pose-frame if it is another frame's)")
+        notes.append(
+            f"{reading.track.msgtype} does not name its frame: taken as the pose of the "
+            "sensor (pass --pose-frame if it is another frame's)"
+        )
     return notes
 
 
-def _write_edges(path: Path, work: Path, session: str, options: IngestOptions,
-                 T_odom_sensor: NDArray[np.float64], covs: list[NDArray[np.float64] | None],
-                 notes: list[str]) -> int:
+def _write_edges(
+    path: Path,
+    work: Path,
+    session: str,
+    options: IngestOptions,
+    T_odom_sensor: NDArray[np.float64],
+    covs: list[NDArray[np.float64] | None],
+    notes: list[str],
+) -> int:
     n = len(T_odom_sensor)
     if options.pose_graph is not None:
         src, dst, T, info = g2o_edges(options.pose_graph, n)
@@ -303,49 +349,75 @@ def _write_edges(path: Path, work: Path, session: str, options: IngestOptions,
         dst = src + 1
         source = "odometry"
         if len(T) and from_cov < len(T):
-            notes.append(f"{len(T) - from_cov} of {len(T)} edges use the default information "
-                         f"(sigma {options.sigma_translation} m, {options.sigma_rotation_deg} deg)")
-    table = pa.table({
-        "session": pa.array([session] * len(T)),
-        "from_keyframe": pa.array(src, pa.int32()),
-        "to_keyframe": pa.array(dst, pa.int32()),
-        "T_from_to": transforms_column(T),
-        "information": pa.FixedSizeListArray.from_arrays(pa.array(info.reshape(-1)), 36),
-        "source": pa.array([source] * len(T)),
-    })
+            notes.append(
+                f"{len(T) - from_cov} of {len(T)} edges use the default information "
+                f"(sigma {options.sigma_translation} m, {options.sigma_rotation_deg} deg)"
+            )
+    table = pa.table(
+        {
+            "session": pa.array([session] * len(T)),
+            "from_keyframe": pa.array(src, pa.int32()),
+            "to_keyframe": pa.array(dst, pa.int32()),
+            "T_from_to": transforms_column(T),
+            "information": pa.FixedSizeListArray.from_arrays(pa.array(info.reshape(-1)), 36),
+            "source": pa.array([source] * len(T)),
+        }
+    )
     write_table("edges", table, table_path(work, "edges", session))
     return len(T)
 
 
 def _write_tf(work: Path, session: str, reading: PoseReading) -> None:
     recs = reading.transforms
-    table = pa.table({
-        "session": pa.array([session] * len(recs), pa.string()),
-        "stamp_ns": pa.array([r.stamp_ns for r in recs], pa.int64()),
-        "parent_frame": pa.array([r.parent for r in recs], pa.string()),
-        "child_frame": pa.array([r.child for r in recs], pa.string()),
-        "is_static": pa.array([r.is_static for r in recs], pa.bool_()),
-        "T_parent_child": transforms_column(
-            np.stack([r.T_parent_child for r in recs]) if recs else np.zeros((0, 4, 4))),
-    })
+    table = pa.table(
+        {
+            "session": pa.array([session] * len(recs), pa.string()),
+            "stamp_ns": pa.array([r.stamp_ns for r in recs], pa.int64()),
+            "parent_frame": pa.array([r.parent for r in recs], pa.string()),
+            "child_frame": pa.array([r.child for r in recs], pa.string()),
+            "is_static": pa.array([r.is_static for r in recs], pa.bool_()),
+            "T_parent_child": transforms_column(
+                np.stack([r.T_parent_child for r in recs]) if recs else np.zeros((0, 4, 4))
+            ),
+        }
+    )
     write_table("tf", table, table_path(work, "tf", session))
 
 
-def _write_session(work: Path, session: str, path: Path, fmt: str, topics: TopicSelection,
-                   reading: PoseReading, frames: _Frames, sensor: str, counts: Counts,
-                   options: IngestOptions, notes: list[str]) -> None:
+def _write_session(
+    work: Path,
+    session: str,
+    path: Path,
+    fmt: str,
+    topics: TopicSelection,
+    reading: PoseReading,
+    frames: _Frames,
+    sensor: str,
+    counts: Counts,
+    options: IngestOptions,
+    notes: list[str],
+) -> None:
     T_body_sensor = next((T for s, T in frames.resolved.values() if s == sensor), np.eye(4))
     row: dict[str, Any] = {
-        "session": session, "source_path": str(path), "format": fmt,
-        "points_topic": topics.points_topic, "pose_topic": topics.pose_topic,
-        "pose_type": topics.pose_type, "tf_topics": list(topics.tf_topics),
-        "odom_frame": frames.odom, "body_frame": frames.body, "sensor_frame": sensor,
+        "session": session,
+        "source_path": str(path),
+        "format": fmt,
+        "points_topic": topics.points_topic,
+        "pose_topic": topics.pose_topic,
+        "pose_type": topics.pose_type,
+        "tf_topics": list(topics.tf_topics),
+        "odom_frame": frames.odom,
+        "body_frame": frames.body,
+        "sensor_frame": sensor,
         "registered_clouds": frames.odom in frames.resolved,
         "T_body_sensor": T_body_sensor.reshape(-1).tolist(),
-        "clouds_read": counts.clouds_read, "keyframes": counts.keyframes,
-        "exact_poses": counts.exact_poses, "interpolated_poses": counts.interpolated_poses,
+        "clouds_read": counts.clouds_read,
+        "keyframes": counts.keyframes,
+        "exact_poses": counts.exact_poses,
+        "interpolated_poses": counts.interpolated_poses,
         "skipped_no_pose": counts.skipped_no_pose,
-        "skipped_undecodable": counts.skipped_undecodable, "skipped_empty": counts.skipped_empty,
+        "skipped_undecodable": counts.skipped_undecodable,
+        "skipped_empty": counts.skipped_empty,
         "skipped_by_selection": counts.skipped_by_selection,
         "nonfinite_points_dropped": counts.nonfinite_points_dropped,
         "pose_messages": len(reading.track.stamps_ns) + reading.track.n_duplicates,
@@ -358,8 +430,12 @@ def _write_session(work: Path, session: str, path: Path, fmt: str, topics: Topic
 
 
 def _write_config(work: Path, session: str, options: IngestOptions) -> None:
-    config = {"session": session, "gmld_logs": __version__, "schema_version": schema_version(),
-              "ingest": json.loads(options.model_dump_json())}
+    config = {
+        "session": session,
+        "gmld_logs": __version__,
+        "schema_version": schema_version(),
+        "ingest": json.loads(options.model_dump_json()),
+    }
     target = work / "config" / f"ingest-{session}.json"
     with atomic_path(target) as tmp:
         tmp.write_text(json.dumps(config, indent=2) + "\n")

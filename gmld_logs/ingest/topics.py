@@ -19,15 +19,17 @@ class TopicSelection:
     tf_topics: tuple[str, ...]
 
 
-def _pick(info: LogInfo, types: tuple[str, ...], given: str | None, what: str, flag: str,
-          hint: str) -> TopicInfo:
+def _pick(
+    info: LogInfo, types: tuple[str, ...], given: str | None, what: str, flag: str, hint: str
+) -> TopicInfo:
     if given is not None:
         topic = info.topic(given)
         if topic is None or topic.msgtype not in types:
             have = ", ".join(f"{t.name} ({t.msgtype})" for t in info.topics if t.msgtype in types)
             state = "is not in the log" if topic is None else f"has type {topic.msgtype}"
-            raise LogContentError(f"{info.path}: {flag} {given} {state}; {what} topics: "
-                                  f"{have or 'none'}")
+            raise LogContentError(
+                f"{info.path}: {flag} {given} {state}; {what} topics: {have or 'none'}"
+            )
         return topic
     candidates = [t for t in info.topics if t.msgtype in types and t.count > 0]
     if not candidates:
@@ -36,18 +38,32 @@ def _pick(info: LogInfo, types: tuple[str, ...], given: str | None, what: str, f
     best = [t for t in candidates if t.count == most]
     if len(best) > 1:
         names = ", ".join(f"{t.name} ({t.msgtype})" for t in best)
-        raise LogContentError(f"{info.path}: several {what} topics with {most} messages: {names}; "
-                              f"choose one with {flag}")
+        raise LogContentError(
+            f"{info.path}: several {what} topics with {most} messages: {names}; "
+            f"choose one with {flag}"
+        )
     return best[0]
 
 
-def select_topics(info: LogInfo, points_topic: str | None = None,
-                  pose_topic: str | None = None) -> TopicSelection:
+def select_topics(
+    info: LogInfo, points_topic: str | None = None, pose_topic: str | None = None
+) -> TopicSelection:
     """Auto-detect (the topic of each needed type with most messages) or check the given topics."""
-    clouds = _pick(info, (CLOUD_TYPE,), points_topic, "sensor_msgs/PointCloud2", "--points-topic",
-                   "gmld needs keyframe or scan clouds")
-    poses = _pick(info, POSE_TYPES, pose_topic, "pose (Odometry, PoseStamped, "
-                  "PoseWithCovarianceStamped, Path)", "--pose-topic",
-                  "clouds without poses cannot be placed; record odometry or keyframe poses")
+    clouds = _pick(
+        info,
+        (CLOUD_TYPE,),
+        points_topic,
+        "sensor_msgs/PointCloud2",
+        "--points-topic",
+        "gmld needs keyframe or scan clouds",
+    )
+    poses = _pick(
+        info,
+        POSE_TYPES,
+        pose_topic,
+        "pose (Odometry, PoseStamped, PoseWithCovarianceStamped, Path)",
+        "--pose-topic",
+        "clouds without poses cannot be placed; record odometry or keyframe poses",
+    )
     tf_topics = tuple(t.name for t in info.topics if t.msgtype in TF_TYPES and t.count > 0)
     return TopicSelection(clouds.name, poses.name, poses.msgtype, tf_topics)

@@ -70,18 +70,24 @@ def detect_format(path: Path) -> LogFormat:
             )
         return fmt
     if path.stat().st_size == 0:
-        raise LogReadError(f"{path}: zero-byte file, nothing was recorded in it; "
-                           "check that the recording finished and was copied whole")
+        raise LogReadError(
+            f"{path}: zero-byte file, nothing was recorded in it; "
+            "check that the recording finished and was copied whole"
+        )
     head = _magic(path)
     by_suffix = next((f for f in FORMATS if f.matches(path)), None)
     if by_suffix is not None:
         if by_suffix.magic is not None and not head.startswith(by_suffix.magic):
-            raise LogReadError(f"{path}: not a {by_suffix.description} (bad magic bytes); "
-                               "the file is damaged or mislabelled")
+            raise LogReadError(
+                f"{path}: not a {by_suffix.description} (bad magic bytes); "
+                "the file is damaged or mislabelled"
+            )
         return by_suffix
     if head.startswith(SQLITE_MAGIC):
-        raise LogReadError(f"{path}: a ROS 2 storage file; pass its bag directory "
-                           "(the folder with metadata.yaml) instead")
+        raise LogReadError(
+            f"{path}: a ROS 2 storage file; pass its bag directory "
+            "(the folder with metadata.yaml) instead"
+        )
     by_magic = next((f for f in FORMATS if f.magic and head.startswith(f.magic)), None)
     if by_magic is None:
         raise LogReadError(f"{path}: not a log gmld can read; pass {WHAT_WE_READ}")

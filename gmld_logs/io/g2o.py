@@ -45,7 +45,15 @@ FIX_TAG = "FIX"
 
 _VERTEX_FIELDS = ("id", "x", "y", "z", "qx", "qy", "qz", "qw")
 _EDGE_FIELDS = (
-    "from id", "to id", "x", "y", "z", "qx", "qy", "qz", "qw",
+    "from id",
+    "to id",
+    "x",
+    "y",
+    "z",
+    "qx",
+    "qy",
+    "qz",
+    "qw",
     *(f"information[{i}]" for i in range(21)),
 )
 _TRIU = np.triu_indices(6)
@@ -86,8 +94,13 @@ def _error(path: Path, lineno: int | None, what: str, todo: str) -> LogReadError
 
 
 def _first_bad_token(
-    path: Path, rows: Sequence[Sequence[str]], linenos: Sequence[int], *,
-    names: Sequence[str], tag: str, int_cols: int,
+    path: Path,
+    rows: Sequence[Sequence[str]],
+    linenos: Sequence[int],
+    *,
+    names: Sequence[str],
+    tag: str,
+    int_cols: int,
 ) -> LogReadError:
     """Find the first token that does not parse, one value at a time (only on the error path)."""
     for row, lineno in zip(rows, linenos, strict=True):
@@ -101,15 +114,22 @@ def _first_bad_token(
             except ValueError:
                 kind = "a 64-bit integer" if col < int_cols else "a number"
                 return _error(
-                    path, lineno, f"{tag} field '{names[col]}' is {token!r}, not {kind}",
+                    path,
+                    lineno,
+                    f"{tag} field '{names[col]}' is {token!r}, not {kind}",
                     "fix or remove this line",
                 )
     return _error(path, None, f"cannot parse {tag} lines", "check the file is a g2o pose graph")
 
 
 def _parse_block(
-    path: Path, rows: list[list[str]], linenos: list[int], *,
-    names: Sequence[str], tag: str, int_cols: int,
+    path: Path,
+    rows: list[list[str]],
+    linenos: list[int],
+    *,
+    names: Sequence[str],
+    tag: str,
+    int_cols: int,
 ) -> tuple[I64, F64]:
     """Convert equal-length token rows into integer id columns and a float value block, in bulk."""
     if not rows:
@@ -123,8 +143,12 @@ def _parse_block(
     finite = np.isfinite(values).all(axis=1)
     if not finite.all():
         k = int(np.argmin(finite))
-        raise _error(path, linenos[k], f"{tag} has a non-finite value (nan or inf)",
-                     "fix or remove this line")
+        raise _error(
+            path,
+            linenos[k],
+            f"{tag} has a non-finite value (nan or inf)",
+            "fix or remove this line",
+        )
     return ids, values
 
 
@@ -134,8 +158,12 @@ def _to_pose(path: Path, values: F64, linenos: list[int], tag: str) -> F64:
     bad = norms < 1e-12
     if bad.any():
         k = int(np.argmax(bad))
-        raise _error(path, linenos[k], f"{tag} has a zero quaternion",
-                     "write a unit quaternion (qx qy qz qw)")
+        raise _error(
+            path,
+            linenos[k],
+            f"{tag} has a zero quaternion",
+            "write a unit quaternion (qx qy qz qw)",
+        )
     return se3.from_translation_quaternion(values[:, :3], values[:, 3:7] / norms[:, None])
 
 
@@ -151,11 +179,13 @@ def read_g2o(path: str | os.PathLike[str]) -> PoseGraph:
     except FileNotFoundError:
         raise _error(p, None, "file not found", "check the path to the g2o pose graph") from None
     except UnicodeDecodeError:
-        raise _error(p, None, "not a text file (not UTF-8)",
-                     "pass a g2o pose graph in text format") from None
+        raise _error(
+            p, None, "not a text file (not UTF-8)", "pass a g2o pose graph in text format"
+        ) from None
     except OSError as exc:
-        raise _error(p, None, f"cannot read ({exc.strerror or exc})",
-                     "check the path and its permissions") from None
+        raise _error(
+            p, None, f"cannot read ({exc.strerror or exc})", "check the path and its permissions"
+        ) from None
 
     v_rows: list[list[str]] = []
     v_lines: list[int] = []
@@ -169,35 +199,55 @@ def read_g2o(path: str | os.PathLike[str]) -> PoseGraph:
         tag, rest = tokens[0], tokens[1:]
         if tag == VERTEX_TAG:
             if len(rest) != len(_VERTEX_FIELDS):
-                raise _error(p, lineno, f"{tag} has {len(rest)} fields, expected "
-                             f"{len(_VERTEX_FIELDS)} (id x y z qx qy qz qw)",
-                             "fix or remove this line")
+                raise _error(
+                    p,
+                    lineno,
+                    f"{tag} has {len(rest)} fields, expected "
+                    f"{len(_VERTEX_FIELDS)} (id x y z qx qy qz qw)",
+                    "fix or remove this line",
+                )
             v_rows.append(rest)
             v_lines.append(lineno)
         elif tag == EDGE_TAG:
             if len(rest) != len(_EDGE_FIELDS):
-                raise _error(p, lineno, f"{tag} has {len(rest)} fields, expected "
-                             f"{len(_EDGE_FIELDS)} (i j x y z qx qy qz qw + 21 information values)",
-                             "fix or remove this line")
+                raise _error(
+                    p,
+                    lineno,
+                    f"{tag} has {len(rest)} fields, expected "
+                    f"{len(_EDGE_FIELDS)} (i j x y z qx qy qz qw + 21 information values)",
+                    "fix or remove this line",
+                )
             e_rows.append(rest)
             e_lines.append(lineno)
         elif tag == FIX_TAG:
             if not rest:
-                raise _error(p, lineno, "FIX line names no vertex id",
-                             "list vertex ids after FIX or remove the line")
+                raise _error(
+                    p,
+                    lineno,
+                    "FIX line names no vertex id",
+                    "list vertex ids after FIX or remove the line",
+                )
             fixed_rows.append((lineno, rest))
         else:
-            raise _error(p, lineno, f"unsupported g2o tag {tag!r}: {_SUPPORTED}",
-                         "convert the graph to 3-D SE3:QUAT or remove those lines")
+            raise _error(
+                p,
+                lineno,
+                f"unsupported g2o tag {tag!r}: {_SUPPORTED}",
+                "convert the graph to 3-D SE3:QUAT or remove those lines",
+            )
 
     if not v_rows and not e_rows:
-        raise _error(p, None, "empty pose graph (no VERTEX_SE3:QUAT or EDGE_SE3:QUAT lines)",
-                     "pass a non-empty g2o pose graph")
+        raise _error(
+            p,
+            None,
+            "empty pose graph (no VERTEX_SE3:QUAT or EDGE_SE3:QUAT lines)",
+            "pass a non-empty g2o pose graph",
+        )
 
-    v_ids2, v_vals = _parse_block(p, v_rows, v_lines, names=_VERTEX_FIELDS, tag=VERTEX_TAG,
-                                  int_cols=1)
-    e_ids, e_vals = _parse_block(p, e_rows, e_lines, names=_EDGE_FIELDS, tag=EDGE_TAG,
-                                 int_cols=2)
+    v_ids2, v_vals = _parse_block(
+        p, v_rows, v_lines, names=_VERTEX_FIELDS, tag=VERTEX_TAG, int_cols=1
+    )
+    e_ids, e_vals = _parse_block(p, e_rows, e_lines, names=_EDGE_FIELDS, tag=EDGE_TAG, int_cols=2)
     v_ids = v_ids2[:, 0]
 
     order = np.argsort(v_ids, kind="stable")
@@ -206,8 +256,12 @@ def read_g2o(path: str | os.PathLike[str]) -> PoseGraph:
     if dup.size:
         dup_id = int(sorted_ids[dup[0]])
         lines = [v_lines[k] for k in np.flatnonzero(v_ids == dup_id)]
-        raise _error(p, lines[1], f"vertex id {dup_id} is defined twice (first on line {lines[0]})",
-                     "give each vertex a unique id")
+        raise _error(
+            p,
+            lines[1],
+            f"vertex id {dup_id} is defined twice (first on line {lines[0]})",
+            "give each vertex a unique id",
+        )
     poses = _to_pose(p, v_vals[order], [v_lines[k] for k in order], VERTEX_TAG)
 
     e_from = e_ids[:, 0].copy()
@@ -216,8 +270,13 @@ def read_g2o(path: str | os.PathLike[str]) -> PoseGraph:
     if not known.all():
         k = int(np.argmin(known))
         missing = int(e_from[k]) if e_from[k] not in sorted_ids else int(e_to[k])
-        raise _error(p, e_lines[k], f"EDGE_SE3:QUAT references vertex {missing}, which is not "
-                     "defined by any VERTEX_SE3:QUAT line", "add the vertex or remove the edge")
+        raise _error(
+            p,
+            e_lines[k],
+            f"EDGE_SE3:QUAT references vertex {missing}, which is not "
+            "defined by any VERTEX_SE3:QUAT line",
+            "add the vertex or remove the edge",
+        )
     T_from_to = _to_pose(p, e_vals[:, :7], e_lines, EDGE_TAG)
     info_q = np.zeros((len(e_rows), 6, 6))
     info_q[:, _TRIU[0], _TRIU[1]] = e_vals[:, 7:]
@@ -231,11 +290,19 @@ def read_g2o(path: str | os.PathLike[str]) -> PoseGraph:
             try:
                 vid = int(token)
             except ValueError:
-                raise _error(p, lineno, f"FIX vertex id {token!r} is not an integer",
-                             "fix or remove this line") from None
+                raise _error(
+                    p,
+                    lineno,
+                    f"FIX vertex id {token!r} is not an integer",
+                    "fix or remove this line",
+                ) from None
             if vid not in known_ids:
-                raise _error(p, lineno, f"FIX names vertex {vid}, which is not defined",
-                             "add the vertex or remove it from the FIX line")
+                raise _error(
+                    p,
+                    lineno,
+                    f"FIX names vertex {vid}, which is not defined",
+                    "add the vertex or remove it from the FIX line",
+                )
             fixed.add(vid)
 
     return PoseGraph(
@@ -263,8 +330,14 @@ def _format_lines(graph: PoseGraph) -> Iterable[str]:
     info_q = info * inv_j[None, :, None] * inv_j[None, None, :]
     upper = info_q[:, _TRIU[0], _TRIU[1]]
     efmt = EDGE_TAG + " %d %d" + " %.17g" * 28 + "\n"
-    rows = zip(graph.edges_from.tolist(), graph.edges_to.tolist(), et.tolist(), eq.tolist(),
-               upper.tolist(), strict=True)
+    rows = zip(
+        graph.edges_from.tolist(),
+        graph.edges_to.tolist(),
+        et.tolist(),
+        eq.tolist(),
+        upper.tolist(),
+        strict=True,
+    )
     for i, j, tv, qv, uv in rows:
         yield efmt % (i, j, *tv, *qv, *uv)
 
@@ -276,16 +349,22 @@ def write_g2o(path: str | os.PathLike[str], graph: PoseGraph) -> None:
     (``info_q = J⁻ᵀ info_r J⁻¹``). Raises :class:`OutputError` when the file cannot be written.
     """
     n, m = len(graph.vertex_ids), len(graph.edges_from)
-    if graph.poses.shape != (n, 4, 4) or graph.T_from_to.shape != (m, 4, 4) \
-            or graph.information.shape != (m, 6, 6) or graph.edges_to.shape != (m,):
+    if (
+        graph.poses.shape != (n, 4, 4)
+        or graph.T_from_to.shape != (m, 4, 4)
+        or graph.information.shape != (m, 6, 6)
+        or graph.edges_to.shape != (m,)
+    ):
         raise ValueError("PoseGraph arrays have inconsistent shapes")
     p = Path(path)
     lines = list(_format_lines(graph))
     try:
         fd, tmp_name = tempfile.mkstemp(prefix=f".{p.name}.", suffix=".tmp", dir=p.parent)
     except OSError as exc:
-        raise OutputError(f"{p}: cannot create a file in {p.parent} ({exc.strerror or exc}); "
-                          "check the folder exists and is writable") from None
+        raise OutputError(
+            f"{p}: cannot create a file in {p.parent} ({exc.strerror or exc}); "
+            "check the folder exists and is writable"
+        ) from None
     tmp = Path(tmp_name)
     try:
         tmp.chmod(0o644)  # mkstemp creates 0600; a pose graph is not secret
@@ -296,5 +375,7 @@ def write_g2o(path: str | os.PathLike[str], graph: PoseGraph) -> None:
         tmp.replace(p)  # os.replace: atomic within one file system
     except OSError as exc:
         tmp.unlink(missing_ok=True)
-        raise OutputError(f"{p}: cannot write the pose graph ({exc.strerror or exc}); "
-                          "check free space and permissions") from None
+        raise OutputError(
+            f"{p}: cannot write the pose graph ({exc.strerror or exc}); "
+            "check free space and permissions"
+        ) from None

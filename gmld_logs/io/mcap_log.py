@@ -64,8 +64,9 @@ class McapLog:
         return summary if indexed <= set(summary.channels) else None
 
     def _fail(self, err: BaseException) -> LogReadError:
-        return LogReadError(f"{self.path}: cannot read MCAP data ({type(err).__name__}: {err}); "
-                            f"{READ_HINT}")
+        return LogReadError(
+            f"{self.path}: cannot read MCAP data ({type(err).__name__}: {err}); {READ_HINT}"
+        )
 
     def info(self) -> LogInfo:
         """Topics with types and counts: from the summary statistics, else by scanning the file."""
@@ -74,11 +75,16 @@ class McapLog:
         return self._info
 
     def _scan_info(self) -> LogInfo:
-        if self._summary is not None and self._summary.statistics is not None:
-            stats = self._summary.statistics
+        summary = self._summary
+        if (
+            summary is not None
+            and summary.statistics is not None
+            and set(summary.statistics.channel_message_counts) <= set(summary.channels)
+        ):
+            stats = summary.statistics
             counts = dict(stats.channel_message_counts)
-            channels = self._summary.channels
-            schemas = self._summary.schemas
+            channels = summary.channels
+            schemas = summary.schemas
             start, end = stats.message_start_time, stats.message_end_time
         else:
             counts, channels, schemas = {}, {}, {}

@@ -8,7 +8,7 @@ clouds with NaN/inf where there was no return, and the big-endian flag.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 from numpy.typing import NDArray
@@ -16,7 +16,16 @@ from numpy.typing import NDArray
 from gmld_logs.io.typestore import ros2_typestore
 
 # sensor_msgs/PointField datatype constants -> numpy type codes.
-POINTFIELD_TYPES: dict[int, str] = {1: "i1", 2: "u1", 3: "i2", 4: "u2", 5: "i4", 6: "u4", 7: "f4", 8: "f8"}
+POINTFIELD_TYPES: dict[int, str] = {
+    1: "i1",
+    2: "u1",
+    3: "i2",
+    4: "u2",
+    5: "i4",
+    6: "u4",
+    7: "f4",
+    8: "f8",
+}
 _NUMPY_TO_POINTFIELD = {np.dtype(code).str[1:]: key for key, code in POINTFIELD_TYPES.items()}
 INTENSITY_FIELDS = ("intensity", "i", "reflectivity")
 
@@ -83,7 +92,9 @@ def decode_pointcloud2(msg: Any) -> DecodedCloud:
         names.append(name)
         formats.append(dt)
         offsets.append(int(field.offset))
-    layout = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    layout = np.dtype(
+        {"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step}
+    )
     rows = np.ndarray(
         shape=(height, width), dtype=layout, buffer=data, offset=0, strides=(row_step, point_step)
     ).reshape(-1)
@@ -126,7 +137,7 @@ def encode_pointcloud2(
     n = xyz.shape[0]
     if height < 1 or n % height:
         raise ValueError(f"{n} points do not form {height} rows")
-    order = ">" if big_endian else "<"
+    order: Literal[">", "<"] = ">" if big_endian else "<"
     fdt = xyz.dtype.newbyteorder(order)
     names = ["x", "y", "z"]
     formats: list[np.dtype[Any]] = [fdt, fdt, fdt]
@@ -135,7 +146,9 @@ def encode_pointcloud2(
         formats.append(np.dtype(np.float32).newbyteorder(order))
     offsets = list(np.cumsum([0] + [f.itemsize for f in formats])[:-1])
     point_step = int(sum(f.itemsize for f in formats)) + pad_bytes
-    layout = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step})
+    layout = np.dtype(
+        {"names": names, "formats": formats, "offsets": offsets, "itemsize": point_step}
+    )
     buf = np.zeros(n, dtype=layout)
     buf["x"], buf["y"], buf["z"] = xyz[:, 0], xyz[:, 1], xyz[:, 2]
     if intensity is not None:

@@ -1,4 +1,4 @@
-"""Pose and tf messages -> arrays: Odometry, PoseStamped, PoseWithCovarianceStamped, Path, TFMessage."""
+"""Pose and tf messages to arrays: Odometry, PoseStamped, PoseWithCovariance, Path, TFMessage."""
 
 from __future__ import annotations
 
@@ -36,27 +36,56 @@ def _covariance(values: Any) -> NDArray[np.float64]:
     return np.asarray(values, dtype=np.float64).reshape(6, 6)
 
 
-def pose_samples(msgtype: str, msg: Any) -> list[tuple[int, str, str, NDArray[np.float64],
-                                                       NDArray[np.float64] | None]]:
+def pose_samples(
+    msgtype: str, msg: Any
+) -> list[tuple[int, str, str, NDArray[np.float64], NDArray[np.float64] | None]]:
     """``(stamp_ns, frame, body_frame, T_frame_body, covariance | None)`` for each pose in ``msg``.
 
     ``body_frame`` is empty where the type does not name it (all but Odometry). A Path gives all
     its poses; the caller keeps the last message of a growing path.
     """
     if msgtype == "nav_msgs/msg/Odometry":
-        return [(header_stamp_ns(msg), frame_name(msg.header.frame_id),
-                 frame_name(msg.child_frame_id), _pose_matrix(msg.pose.pose),
-                 _covariance(msg.pose.covariance))]
+        return [
+            (
+                header_stamp_ns(msg),
+                frame_name(msg.header.frame_id),
+                frame_name(msg.child_frame_id),
+                _pose_matrix(msg.pose.pose),
+                _covariance(msg.pose.covariance),
+            )
+        ]
     if msgtype == "geometry_msgs/msg/PoseWithCovarianceStamped":
-        return [(header_stamp_ns(msg), frame_name(msg.header.frame_id), "",
-                 _pose_matrix(msg.pose.pose), _covariance(msg.pose.covariance))]
+        return [
+            (
+                header_stamp_ns(msg),
+                frame_name(msg.header.frame_id),
+                "",
+                _pose_matrix(msg.pose.pose),
+                _covariance(msg.pose.covariance),
+            )
+        ]
     if msgtype == "geometry_msgs/msg/PoseStamped":
-        return [(header_stamp_ns(msg), frame_name(msg.header.frame_id), "",
-                 _pose_matrix(msg.pose), None)]
+        return [
+            (
+                header_stamp_ns(msg),
+                frame_name(msg.header.frame_id),
+                "",
+                _pose_matrix(msg.pose),
+                None,
+            )
+        ]
     if msgtype == "nav_msgs/msg/Path":
         path_frame = frame_name(msg.header.frame_id)
-        return [(header_stamp_ns(p), frame_name(p.header.frame_id) or path_frame, "",
-                 _pose_matrix(p.pose), None) for p in msg.poses]
+        return [
+            (
+                header_stamp_ns(p),
+                frame_name(p.header.frame_id) or path_frame,
+                "",
+                _pose_matrix(p.pose),
+                None,
+            )
+            for p in msg.poses
+        ]
     raise ValueError(f"not a pose type: {msgtype}")
 
 
@@ -66,6 +95,13 @@ def transform_records(msg: Any, is_static: bool) -> list[TransformRecord]:
     for tf in msg.transforms:
         t, q = tf.transform.translation, tf.transform.rotation
         T = from_translation_quaternion(np.array([t.x, t.y, t.z]), np.array([q.x, q.y, q.z, q.w]))
-        out.append(TransformRecord(header_stamp_ns(tf), frame_name(tf.header.frame_id),
-                                   frame_name(tf.child_frame_id), T, is_static))
+        out.append(
+            TransformRecord(
+                header_stamp_ns(tf),
+                frame_name(tf.header.frame_id),
+                frame_name(tf.child_frame_id),
+                T,
+                is_static,
+            )
+        )
     return out

@@ -30,15 +30,21 @@ class RosbagLog:
         self._info: LogInfo | None = None
 
     def _fail(self, err: BaseException) -> LogReadError:
-        return LogReadError(f"{self.path}: cannot read messages ({type(err).__name__}: {err}); "
-                            f"{HINTS[self.format_name]}")
+        return LogReadError(
+            f"{self.path}: cannot read messages ({type(err).__name__}: {err}); "
+            f"{HINTS[self.format_name]}"
+        )
 
     def info(self) -> LogInfo:
         """Topics, types and counts from the bag's index or metadata."""
         if self._info is None:
             topics = tuple(
-                TopicInfo(name, t.msgtype or "<mixed types>", t.msgcount,
-                          "ros1" if self.format_name == "ros1" else "cdr")
+                TopicInfo(
+                    name,
+                    t.msgtype or "<mixed types>",
+                    t.msgcount,
+                    "ros1" if self.format_name == "ros1" else "cdr",
+                )
                 for name, t in sorted(self._reader.topics.items())
             )
             count = sum(t.count for t in topics)

@@ -123,8 +123,10 @@ def test_vertices_sorted_and_edges_in_file_order(tmp_path: Path) -> None:
     path = tmp_path / "order.g2o"
     path.write_text(
         "VERTEX_SE3:QUAT 9 9 0 0 0 0 0 1\nVERTEX_SE3:QUAT 3 3 0 0 0 0 0 1\n"
-        + "".join(f"EDGE_SE3:QUAT {i} {j} 0 0 0 0 0 0 1 " + " ".join(["1"] * 21) + "\n"
-                  for i, j in [(9, 3), (3, 9)])
+        + "".join(
+            f"EDGE_SE3:QUAT {i} {j} 0 0 0 0 0 0 1 " + " ".join(["1"] * 21) + "\n"
+            for i, j in [(9, 3), (3, 9)]
+        )
         + "FIX 9\n"
     )
     graph = read_g2o(path)
@@ -151,11 +153,15 @@ _INFO = " ".join(["1"] * 21)
         (_V0 + "VERTEX_SE3:QUAT 1 nan 0 0 0 0 0 1\n", r"bad\.g2o:2: .*non-finite"),
         (_V0 + "VERTEX_SE3:QUAT 1 0 0 0 0 0 0 0\n", r"bad\.g2o:2: .*zero quaternion"),
         (_V0 + "\n" + _V0, r"bad\.g2o:3: vertex id 0 is defined twice \(first on line 1\)"),
-        (_V0 + "EDGE_SE3:QUAT 0 1 0 0 0 0 0 0 1 " + _INFO + "\n",
-         r"bad\.g2o:2: .*references vertex 1"),
+        (
+            _V0 + "EDGE_SE3:QUAT 0 1 0 0 0 0 0 0 1 " + _INFO + "\n",
+            r"bad\.g2o:2: .*references vertex 1",
+        ),
         (_V0 + "EDGE_SE3:QUAT 0 0 0 0 0 0 0 0 1 1 1\n", r"bad\.g2o:2: .*11 fields, expected 30"),
-        (_V0 + "EDGE_SE3:QUAT 0 0 0 0 0 0 0 0 1 " + _INFO.replace("1", "x", 1) + "\n",
-         r"bad\.g2o:2: .*'information\[0\]' is 'x'"),
+        (
+            _V0 + "EDGE_SE3:QUAT 0 0 0 0 0 0 0 0 1 " + _INFO.replace("1", "x", 1) + "\n",
+            r"bad\.g2o:2: .*'information\[0\]' is 'x'",
+        ),
         (_V0 + "FIX 4\n", r"bad\.g2o:2: FIX names vertex 4"),
         (_V0 + "FIX\n", r"bad\.g2o:2: FIX line names no vertex"),
     ],

@@ -1,0 +1,1 @@
+"""The ``gmld`` command line: one command per stage; heavy imports inside the commands."""

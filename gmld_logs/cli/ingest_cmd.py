@@ -1,0 +1,136 @@
+"""``gmld ingest``: logs -> Parquet tables in a work directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeRemainingColumn,
+)
+from rich.table import Table
+
+from gmld_logs.errors import ConfigError
+
+
+def ingest(
+    logs: Annotated[list[Path], typer.Argument(help="Session logs: .mcap, .bag, ROS 2 bag dirs.")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="Work directory for the tables.")],
+    points_topic: Annotated[
+        str | None, typer.Option(help="PointCloud2 topic (default: auto).")
+    ] = None,
+    pose_topic: Annotated[str | None, typer.Option(help="Pose topic (default: auto).")] = None,
+    pose_frame: Annotated[
+        str | None,
+        typer.Option(
+            help="Frame whose pose the pose topic gives (default: Odometry's child frame, "
+            "else the sensor's)."
+        ),
+    ] = None,
+    sensor_frame: Annotated[
+        str | None,
+        typer.Option(help="Sensor frame name for clouds published in the odometry frame."),
+    ] = None,
+    pose_tolerance: Annotated[
+        float, typer.Option(help="Seconds within which bracketing poses are interpolated.")
+    ] = 0.1,
+    keyframe_distance: Annotated[
+        float | None,
+        typer.Option(help="Select keyframes from raw scans: after moving this far (m)."),
+    ] = None,
+    keyframe_angle: Annotated[
+        float | None, typer.Option(help="... or after turning this much (deg).")
+    ] = None,
+    pose_graph: Annotated[
+        Path | None, typer.Option(help="g2o pose graph of the session (one log only).")
+    ] = None,
+) -> int:
+    """Read keyframe clouds, poses and tf from each log into WORK/{sessions,keyframes,edges,tf}/.
+
+    Example: gmld ingest session_a.mcap session_b/ -o work
+    """
+    from pydantic import ValidationError
+
+    from gmld_logs.ingest.options import IngestOptions
+    from gmld_logs.ingest.session import ingest_log, session_id
+
+    try:
+        options = IngestOptions(
+            points_topic=points_topic,
+            pose_topic=pose_topic,
+            pose_frame=pose_frame,
+            sensor_frame=sensor_frame,
+            pose_tolerance_s=pose_tolerance,
+            keyframe_distance=keyframe_distance,
+            keyframe_angle=keyframe_angle,
+            pose_graph=pose_graph,
+        )
+    except ValidationError as err:
+        first = err.errors()[0]
+        raise ConfigError(f"--{str(first['loc'][0]).replace('_', '-')}: {first['msg']}") from err
+    if pose_graph is not None and len(logs) != 1:
+        raise ConfigError("--pose-graph belongs to one session: ingest that log on its own")
+    names = [session_id(p.absolute()) for p in logs]
+    dupes = sorted({n for n in names if names.count(n) > 1})
+    if dupes:
+        raise ConfigError(
+            f"several logs would be session {', '.join(dupes)}; sessions are named "
+            "after their log, so rename one"
+        )
+    console = Console(highlight=False)
+    results = []
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=True,
+    ) as bar:
+        for path, name in zip(logs, names, strict=True):
+            task = bar.add_task(f"ingest {name}", total=None)
+
+            def step(done: int, total: int, task: TaskID = task) -> None:
+                bar.update(task, completed=done, total=total or None)
+
+            results.append(ingest_log(path, out, options, progress=step))
+    table = Table(title=f"ingested into {out}", header_style="bold")
+    for col in (
+        "session",
+        "format",
+        "clouds",
+        "keyframes",
+        "no pose",
+        "bad",
+        "empty",
+        "unselected",
+        "NaN pts",
+        "edges",
+    ):
+        table.add_column(col, justify="left" if col in ("session", "format") else "right")
+    for r in results:
+        c = r.counts
+        table.add_row(
+            r.session,
+            r.format,
+            str(c.clouds_read),
+            str(c.keyframes),
+            str(c.skipped_no_pose),
+            str(c.skipped_undecodable),
+            str(c.skipped_empty),
+            str(c.skipped_by_selection),
+            str(c.nonfinite_points_dropped),
+            str(r.n_edges),
+        )
+    console.print(table)
+    for r in results:
+        for note in r.notes:
+            console.print(f"  {r.session}: {note}", markup=False)
+    return 0

@@ -1,0 +1,64 @@
+"""Entry point of ``gmld``: known errors are one line and a non-zero exit, never a traceback."""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import traceback
+from pathlib import Path
+
+import click
+import typer
+from rich.console import Console
+
+from gmld_logs.cli import ingest_cmd, inspect_cmd
+from gmld_logs.errors import GmldError
+
+app = typer.Typer(
+    name="gmld",
+    help="Merge LiDAR maps from separate field sessions (MCAP, ROS 2 bags, ROS 1 bags).",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+app.command("inspect")(inspect_cmd.inspect)
+app.command("ingest")(ingest_cmd.ingest)
+
+INTERNAL_ERROR = 70
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run ``gmld`` with ``argv``; returns the exit code (tests call this in-process)."""
+    err_console = Console(stderr=True, highlight=False, soft_wrap=True)
+    try:
+        result = typer.main.get_command(app).main(
+            args=argv if argv is not None else sys.argv[1:], prog_name="gmld", standalone_mode=False
+        )
+    except GmldError as err:
+        err_console.print(f"gmld: error: {err}", markup=False)
+        return err.exit_code
+    except click.exceptions.Abort:
+        err_console.print("gmld: aborted", markup=False)
+        return 130
+    except click.ClickException as err:
+        err.show()
+        return err.exit_code
+    except Exception as err:  # a bug of ours: keep the traceback for the report, show one line
+        log = Path(tempfile.gettempdir()) / "gmld-crash.log"
+        log.write_text(traceback.format_exc())
+        err_console.print(
+            f"gmld: internal error ({type(err).__name__}: {err}); traceback in "
+            f"{log}; please report it",
+            markup=False,
+        )
+        return INTERNAL_ERROR
+    return int(result or 0)
+
+
+def run() -> None:
+    """Console-script entry: exit with :func:`main`'s code."""
+    sys.exit(main())
+
+
+if __name__ == "__main__":  # pragma: no cover
+    run()
