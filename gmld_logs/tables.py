@@ -117,6 +117,18 @@ def atomic_path(path: Path) -> Iterator[Path]:
         raise
 
 
+def writer_options(name: str) -> dict[str, Any]:
+    """Parquet options: dictionaries for strings, statistics for scalars only (points are noise)."""
+    schema = table_schema(name)
+    strings = [f.name for f in schema if pa.types.is_string(f.type)]
+    scalars = [f.name for f in schema if not pa.types.is_nested(f.type)]
+    return {
+        "compression": PARQUET_COMPRESSION,
+        "use_dictionary": strings,
+        "write_statistics": scalars,
+    }
+
+
 class TableWriter:
     """Streams row groups of one table to Parquet, atomically (temp file, then rename)."""
 
@@ -126,9 +138,7 @@ class TableWriter:
         self._ctx = atomic_path(path)
         self._tmp = self._ctx.__enter__()
         try:
-            self._writer = pq.ParquetWriter(
-                self._tmp, table_schema(name), compression=PARQUET_COMPRESSION
-            )
+            self._writer = pq.ParquetWriter(self._tmp, table_schema(name), **writer_options(name))
         except OSError as err:
             self._ctx.__exit__(type(err), err, None)
             raise OutputError(f"{path}: cannot write ({err}); check the output directory") from err

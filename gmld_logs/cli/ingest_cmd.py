@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Annotated
 
 import typer
+from rich import box
 from rich.console import Console
 from rich.progress import (
     BarColumn,
@@ -85,6 +86,8 @@ def ingest(
             "after their log, so rename one"
         )
     console = Console(highlight=False)
+    if not console.is_terminal:
+        console.width = 160  # a pipe or a log file: no need to squeeze the summary
     results = []
     with Progress(
         TextColumn("{task.description}"),
@@ -101,20 +104,11 @@ def ingest(
                 bar.update(task, completed=done, total=total or None)
 
             results.append(ingest_log(path, out, options, progress=step))
-    table = Table(title=f"ingested into {out}", header_style="bold")
-    for col in (
-        "session",
-        "format",
-        "clouds",
-        "keyframes",
-        "no pose",
-        "bad",
-        "empty",
-        "unselected",
-        "NaN pts",
-        "edges",
-    ):
-        table.add_column(col, justify="left" if col in ("session", "format") else "right")
+    table = Table(title=f"ingested into {out}", header_style="bold", box=box.SIMPLE)
+    table.add_column("session", no_wrap=True)
+    table.add_column("fmt", no_wrap=True)
+    for col in ("clouds", "keyframes", "no pose", "bad", "empty", "unselected", "NaN", "edges"):
+        table.add_column(col, justify="right", no_wrap=True)
     for r in results:
         c = r.counts
         table.add_row(
