@@ -28,7 +28,7 @@ tables:
       - {name: skipped_undecodable, type: int64, doc: Clouds that could not be decoded.}
       - {name: skipped_empty, type: int64, doc: Clouds with no finite point.}
       - {name: skipped_by_selection, type: int64, doc: Clouds left out by keyframe selection.}
-      - {name: nonfinite_points_dropped, type: int64, doc: NaN/inf points dropped over all keyframes.}
+      - {name: nonfinite_points_dropped, type: int64, doc: NaN/inf points dropped over all decoded clouds.}
       - {name: pose_messages, type: int64, doc: Pose samples read.}
       - {name: pose_undecodable, type: int64, doc: Pose messages that could not be decoded.}
       - {name: edges_source, type: string, doc: "Where the pose-graph edges come from: odometry or a g2o path."}

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable
 from dataclasses import dataclass
 
 import numpy as np
@@ -11,7 +12,7 @@ from gmld_logs.errors import LogContentError
 from gmld_logs.geometry.se3 import interpolate
 from gmld_logs.io.ros_poses import pose_samples, transform_records
 from gmld_logs.io.source import LogSource, MessageDecodeError
-from gmld_logs.records import PoseTrack, TransformRecord
+from gmld_logs.records import PoseTrack, RawMessage, TransformRecord
 
 EXACT, INTERPOLATED, NO_POSE = 1, 2, 0
 
@@ -27,14 +28,14 @@ class PoseReading:
 
 
 def read_poses(
-    source: LogSource, pose_topic: str, pose_type: str, tf_topics: tuple[str, ...]
+    source: LogSource, messages: Iterable[RawMessage], pose_topic: str, pose_type: str
 ) -> PoseReading:
-    """Read the pose topic and tf topics in one pass."""
+    """Poses and tf from ``messages`` (the pose topic and tf topics of ``source``)."""
     samples: list[tuple[int, str, str, NDArray[np.float64], NDArray[np.float64] | None]] = []
     transforms: list[TransformRecord] = []
     bad, first_error = 0, ""
     last_path: list[tuple[int, str, str, NDArray[np.float64], NDArray[np.float64] | None]] = []
-    for raw in source.messages([pose_topic, *tf_topics]):
+    for raw in messages:
         try:
             msg = source.decode(raw)
         except MessageDecodeError as err:

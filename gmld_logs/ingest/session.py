@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,6 +24,7 @@ from gmld_logs.io.pointcloud2 import CloudDecodeError, decode_pointcloud2, heade
 from gmld_logs.io.ros_poses import frame_name
 from gmld_logs.io.source import LogSource, MessageDecodeError
 from gmld_logs.io.tf_tree import TfTree
+from gmld_logs.records import RawMessage
 from gmld_logs.tables import (
     TableWriter,
     atomic_path,
@@ -45,6 +46,47 @@ def session_id(path: Path) -> str:
 def table_path(work: Path, table: str, session: str) -> Path:
     """Where table ``table`` of ``session`` lives in a work directory."""
     return work / table / f"{session}.parquet"
+
+
+def _partial_path(work: Path, table: str, session: str) -> Path:
+    """Where table ``table`` of ``session`` is staged until every table of it is written."""
+    final = table_path(work, table, session)
+    return final.with_name(f".{final.name}.partial")
+
+
+READ_ONCE_BUDGET_BYTES = 1 << 29
+
+
+class CloudBuffer:
+    """Cloud messages met in the pose pass, kept while they fit a memory budget.
+
+    A log whose clouds fit is read once; a larger one is read a second time for its clouds, so
+    memory stays bounded whatever the log's size.
+    """
+
+    def __init__(self, topic: str, budget_bytes: int = READ_ONCE_BUDGET_BYTES) -> None:
+        self.topic = topic
+        self.budget = budget_bytes
+        self.kept: list[RawMessage] | None = []
+        self.size = 0
+
+    def keep_clouds(self, messages: Iterable[RawMessage]) -> Iterator[RawMessage]:
+        """Pass on every message but the clouds, which are kept (or dropped over budget)."""
+        for raw in messages:
+            if raw.topic != self.topic:
+                yield raw
+            elif self.kept is not None:
+                self.size += len(raw.data)
+                if self.size > self.budget:
+                    self.kept = None
+                else:
+                    self.kept.append(raw)
+
+    def clouds(self, source: LogSource) -> Iterable[RawMessage]:
+        """The kept clouds, or a second read of the cloud topic when they did not fit."""
+        if self.kept is not None:
+            return self.kept
+        return source.messages([self.topic])
 
 
 @dataclass
@@ -176,6 +218,7 @@ def _moved_enough(
 
 def _read_keyframes(
     source: LogSource,
+    clouds: Iterable[RawMessage],
     session: str,
     topics: TopicSelection,
     reading: PoseReading,
@@ -194,7 +237,7 @@ def _read_keyframes(
     covs: list[NDArray[np.float64] | None] = []
     last_T: NDArray[np.float64] | None = None
     first_sensor = ""
-    for raw in source.messages([topics.points_topic]):
+    for raw in clouds:
         counts.clouds_read += 1
         if progress is not None:
             progress(counts.clouds_read, total_n)
@@ -262,19 +305,29 @@ def ingest_log(
         if info.message_count == 0:
             raise LogContentError(f"{path}: the log holds no messages; nothing to ingest")
         topics = select_topics(info, options.points_topic, options.pose_topic)
-        reading = read_poses(source, topics.pose_topic, topics.pose_type, topics.tf_topics)
+        buffer = CloudBuffer(topics.points_topic)
+        first_pass = source.messages([topics.pose_topic, *topics.tf_topics, topics.points_topic])
+        reading = read_poses(
+            source, buffer.keep_clouds(first_pass), topics.pose_topic, topics.pose_type
+        )
         frames = _frames(reading, options)
-        kf_path = table_path(work, "keyframes", session)
-        writer = TableWriter("keyframes", kf_path.with_name(f".{kf_path.name}.partial"))
+        writer = TableWriter("keyframes", _partial_path(work, "keyframes", session))
         try:
             counts, T_odom_sensor, covs, sensor = _read_keyframes(
-                source, session, topics, reading, frames, options, writer, progress
+                source,
+                buffer.clouds(source),
+                session,
+                topics,
+                reading,
+                frames,
+                options,
+                writer,
+                progress,
             )
         except BaseException:
             writer.close(ok=False)
             raise
         writer.close()
-    partial = writer.path
     try:
         if counts.keyframes == 0:
             raise LogContentError(_no_keyframes_message(path, topics, counts))
@@ -294,9 +347,11 @@ def ingest_log(
             options,
             notes,
         )
-        partial.replace(kf_path)
+        for table in TABLES:  # staged tables go into place only once all of them are written
+            _partial_path(work, table, session).replace(table_path(work, table, session))
     finally:
-        partial.unlink(missing_ok=True)
+        for table in TABLES:
+            _partial_path(work, table, session).unlink(missing_ok=True)
     _write_config(work, session, options)
     return SessionResult(session, path, info.format, topics, counts, n_edges, notes)
 
@@ -363,7 +418,7 @@ def _write_edges(
             "source": pa.array([source] * len(T)),
         }
     )
-    write_table("edges", table, table_path(work, "edges", session))
+    write_table("edges", table, _partial_path(work, "edges", session))
     return len(T)
 
 
@@ -381,7 +436,7 @@ def _write_tf(work: Path, session: str, reading: PoseReading) -> None:
             ),
         }
     )
-    write_table("tf", table, table_path(work, "tf", session))
+    write_table("tf", table, _partial_path(work, "tf", session))
 
 
 def _write_session(
@@ -426,7 +481,7 @@ def _write_session(
         "notes": notes,
     }
     table = pa.Table.from_pylist([row])
-    write_table("sessions", table, table_path(work, "sessions", session))
+    write_table("sessions", table, _partial_path(work, "sessions", session))
 
 
 def _write_config(work: Path, session: str, options: IngestOptions) -> None:
