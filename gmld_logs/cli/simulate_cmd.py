@@ -1,0 +1,95 @@
+"""``gmld simulate``: multi-session LiDAR field logs with ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+from rich.table import Table
+
+
+def simulate(
+    out: Annotated[Path, typer.Option("--out", "-o", help="New directory for logs and truth.")],
+    world: Annotated[str, typer.Option(help="urban, suburban or forest.")] = "urban",
+    aliasing: Annotated[bool, typer.Option(help="Repeat identical blocks along roads.")] = False,
+    trajectory: Annotated[
+        str, typer.Option(help="kitti00, procedural, or a TUM/KITTI pose file.")
+    ] = "kitti00",
+    sessions: Annotated[int, typer.Option(help="Number of overlapping sessions.")] = 4,
+    sensor: Annotated[str, typer.Option(help="hdl64, os1_64 or vlp16.")] = "hdl64",
+    fmt: Annotated[
+        str, typer.Option("--format", help="mcap, ros2-sqlite3, ros2-mcap or ros1.")
+    ] = "mcap",
+    seed: Annotated[int, typer.Option(help="World, split, noise and drift seed.")] = 0,
+    keyframe_spacing: Annotated[float, typer.Option(help="Metres between keyframes.")] = 2.0,
+    all_scans: Annotated[
+        bool, typer.Option(help="Write every 10 Hz scan, not only keyframes.")
+    ] = False,
+    organized: Annotated[bool, typer.Option(help="One row per beam, NaN for no return.")] = False,
+    voxel: Annotated[float | None, typer.Option(help="Voxel-average clouds (m).")] = None,
+    max_keyframes: Annotated[int | None, typer.Option(help="Cap per session.")] = None,
+    drift: Annotated[
+        float, typer.Option(help="Odometry translation error, fraction of distance per step.")
+    ] = 0.007,
+    workers: Annotated[int, typer.Option(help="Processes.")] = 2,
+) -> int:
+    """Ray-cast a LiDAR along a drive through a procedural world and write one log per session.
+
+    Example: gmld simulate --world urban --trajectory kitti00 --sessions 4 --sensor hdl64
+    --format mcap -o sim
+    """
+    from pydantic import ValidationError
+
+    from gmld_logs.config import validation_message
+    from gmld_logs.errors import ConfigError
+    from gmld_logs.sim.simulate import SimulateOptions
+    from gmld_logs.sim.simulate import simulate as run
+
+    try:
+        options = SimulateOptions(
+            world=world,
+            aliasing=aliasing,
+            trajectory=trajectory,
+            sessions=sessions,
+            sensor=sensor,
+            format=fmt,
+            seed=seed,
+            keyframe_spacing_m=keyframe_spacing,
+            all_scans=all_scans,
+            organized=organized,
+            voxel_m=voxel,
+            max_keyframes=max_keyframes,
+            drift_translation_frac=drift,
+            workers=workers,
+        )
+    except ValidationError as err:
+        raise ConfigError(validation_message(err, "options")) from err
+    console = Console(highlight=False)
+    with Progress(
+        TextColumn("simulate"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=True,
+    ) as bar:
+        task = bar.add_task("simulate", total=None)
+        outputs = run(
+            options, out, progress=lambda done, total: bar.update(task, completed=done, total=total)
+        )
+    table = Table(title=f"simulated into {out}", header_style="bold")
+    for col in ("session", "log", "clouds", "points/cloud", "length (m)"):
+        table.add_column(col, justify="left" if col in ("session", "log") else "right")
+    for o in outputs:
+        table.add_row(
+            o.name,
+            o.log.name,
+            str(o.clouds),
+            f"{o.points / max(o.clouds, 1):.0f}",
+            f"{o.length_m:.0f}",
+        )
+    console.print(table)
+    return 0

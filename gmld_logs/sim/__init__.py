@@ -1,0 +1,1 @@
+"""Simulator: ray-cast LiDAR in procedural worlds along real and procedural trajectories."""

@@ -1,0 +1,373 @@
+"""``gmld simulate``: sessions of a drive through a procedural world, written as field logs.
+
+Per session: one log (clouds on ``/lidar/points`` in frame ``lidar``, odometry of ``base_link`` in
+the session's own ``odom`` frame on ``/odometry``, the extrinsic on ``/tf_static``), and beside the
+logs, never in them, the ground truth: ``ground_truth/ground_truth.parquet`` (sensor pose in the
+world frame at every cloud stamp) and ``ground_truth/<session>.tum``, plus ``simulation.json``
+(seed, options, world statistics, versions).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from gmld_logs.config import package_versions
+from gmld_logs.errors import ConfigError, OutputError
+from gmld_logs.geometry.se3 import to_translation_quaternion
+from gmld_logs.geometry.voxel import voxel_downsample
+from gmld_logs.io.log_writer import LogWriter
+from gmld_logs.io.messages import odometry_message, tf_message, transform_stamped
+from gmld_logs.io.pointcloud2 import encode_pointcloud2
+from gmld_logs.sim.odometry import DriftModel, simulate_odometry
+from gmld_logs.sim.sessions import SessionPlan, session_overlaps, split_sessions
+from gmld_logs.sim.trajectory import (
+    Trajectory,
+    load_kitti_poses,
+    load_pose_file,
+    procedural_road_network,
+    resample_by_distance,
+    resample_by_time,
+    road_polylines,
+)
+from gmld_logs.sim.world import World, build_world
+
+POINTS_TOPIC = "/lidar/points"
+ODOM_TOPIC = "/odometry"
+SENSOR_FRAME, BASE_FRAME, ODOM_FRAME = "lidar", "base_link", "odom"
+KITTI00_ENV = "GMLD_KITTI00"
+SUFFIX = {"mcap": ".mcap", "ros1": ".bag", "ros2-sqlite3": "", "ros2-mcap": ""}
+
+
+class SimulateOptions(BaseModel):
+    """Everything that determines a simulation; the same options and seed give the same bytes."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    world: Literal["urban", "suburban", "forest"] = "urban"
+    aliasing: bool = Field(False, description="Repeated identical blocks along the roads.")
+    trajectory: str = Field("kitti00", description="kitti00, procedural, or a TUM/KITTI file.")
+    sessions: int = Field(4, ge=1)
+    sensor: Literal["hdl64", "os1_64", "vlp16"] = "hdl64"
+    format: Literal["mcap", "ros2-sqlite3", "ros2-mcap", "ros1"] = "mcap"
+    seed: int = 0
+    keyframe_spacing_m: float = Field(2.0, gt=0, description="Distance between keyframes.")
+    all_scans: bool = Field(False, description="Every scan at 10 Hz instead of keyframes only.")
+    organized: bool = Field(False, description="One row per beam, NaN where no return.")
+    voxel_m: float | None = Field(
+        None,
+        gt=0,
+        description="Voxel-average clouds before writing (smaller logs; not with organized).",
+    )
+    max_keyframes: int | None = Field(None, gt=1, description="Cap per session (small demos).")
+    procedural_length_m: float = Field(3000.0, gt=100)
+    sensor_height_m: float = Field(1.73, gt=0)
+    overlap_m: float = Field(80.0, gt=0)
+    drift_translation_frac: float = Field(0.007, ge=0)
+    drift_yaw_deg_per_sqrt_m: float = Field(0.06, ge=0)
+    workers: int = Field(2, ge=1)
+
+
+@dataclass(frozen=True)
+class SessionOutput:
+    """What was written for one session."""
+
+    name: str
+    log: Path
+    clouds: int
+    points: int
+    length_m: float
+
+
+def kitti00_path() -> Path:
+    """KITTI 00 ground truth: ``$GMLD_KITTI00``, else ``../shared/data/kitti`` of the checkout."""
+    env = os.environ.get(KITTI00_ENV)
+    candidates = [Path(env)] if env else []
+    candidates.append(
+        Path(__file__).resolve().parents[2].parent / "shared" / "data" / "kitti" / "KITTI_00_gt.txt"
+    )
+    for path in candidates:
+        if path.is_file():
+            return path
+    raise ConfigError(
+        f"--trajectory kitti00 needs KITTI_00_gt.txt: set {KITTI00_ENV} to its path, "
+        "or pass --trajectory procedural or a TUM/KITTI pose file"
+    )
+
+
+def source_trajectory(options: SimulateOptions) -> Trajectory:
+    """The drive that the sessions are cut from."""
+    if options.trajectory == "procedural":
+        return procedural_road_network(options.seed, length=options.procedural_length_m)
+    if options.trajectory == "kitti00":
+        path = kitti00_path()
+        times = path.with_name("KITTI_00_gt_times.txt")
+        return load_kitti_poses(path, times if times.is_file() else None, name="kitti00")
+    path = Path(options.trajectory)
+    if not path.is_file():
+        raise ConfigError(
+            f"--trajectory {path}: no such file; give kitti00, procedural or a TUM/KITTI pose file"
+        )
+    return load_pose_file(path)
+
+
+def sensor_extrinsic(height_m: float) -> NDArray[np.float64]:
+    """``T_base_sensor``: the LiDAR on the roof, 0.3 m behind the base origin, level."""
+    T = np.eye(4)
+    T[:3, 3] = (-0.3, 0.0, height_m)
+    return T
+
+
+def on_ground(world: World, T_world_base: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Base poses with z set to the world's ground height under them."""
+    out = T_world_base.copy()
+    out[:, 2, 3] = world.ground_height(T_world_base[:, :2, 3])
+    return out
+
+
+def session_poses(plan: SessionPlan, options: SimulateOptions) -> Trajectory:
+    """The session's ground-truth base poses at keyframes (or every 10 Hz scan)."""
+    traj = plan.trajectory
+    traj = (
+        resample_by_time(traj, 10.0)
+        if options.all_scans
+        else resample_by_distance(traj, options.keyframe_spacing_m)
+    )
+    if options.max_keyframes is not None and len(traj.stamps_ns) > options.max_keyframes:
+        traj = Trajectory(
+            traj.stamps_ns[: options.max_keyframes],
+            traj.T_world_base[: options.max_keyframes],
+            traj.name,
+        )
+    return traj
+
+
+def _write_session(
+    task: tuple[SimulateOptions, int, Path, Any],
+) -> tuple[SessionOutput, dict[str, Any]]:
+    """Worker: build the world (deterministic), ray-cast the session and write its log."""
+    options, index, out, progress = task
+    from gmld_logs.sim.lidar import scan
+    from gmld_logs.sim.sensors import SENSORS
+
+    source = source_trajectory(options)
+    world = build_world(
+        options.world, road_polylines(source), options.seed, aliasing=options.aliasing
+    )
+    plan = _plans(options, source)[index]
+    traj = session_poses(plan, options)
+    T_world_base = on_ground(world, traj.T_world_base)
+    T_base_sensor = sensor_extrinsic(options.sensor_height_m)
+    T_world_sensor = T_world_base @ T_base_sensor
+    drift = DriftModel(
+        translation_frac=options.drift_translation_frac,
+        yaw_rw_deg_per_sqrt_m=options.drift_yaw_deg_per_sqrt_m,
+    )
+    odom = simulate_odometry(T_world_base, drift, np.random.default_rng([options.seed, index, 1]))
+    sensor = SENSORS[options.sensor]
+    log = out / f"{plan.name}{SUFFIX[options.format]}"
+    points = 0
+    with LogWriter(log, options.format) as writer:
+        t0 = int(traj.stamps_ns[0])
+        writer.write(
+            "/tf_static",
+            "tf2_msgs/msg/TFMessage",
+            tf_message([transform_stamped(t0, BASE_FRAME, SENSOR_FRAME, T_base_sensor)]),
+            t0,
+        )
+        for k, stamp in enumerate(traj.stamps_ns.tolist()):
+            cov = odom.covariance[k - 1] if k else np.diag([1e-8] * 6)
+            writer.write(
+                ODOM_TOPIC,
+                "nav_msgs/msg/Odometry",
+                odometry_message(stamp, ODOM_FRAME, BASE_FRAME, odom.T_odom_base[k], cov),
+                stamp,
+            )
+            sweep = scan(
+                world,
+                T_world_sensor[k],
+                sensor,
+                np.random.default_rng([options.seed, index, 2, k]),
+                organized=options.organized,
+            )
+            xyz, intensity = sweep.xyz.reshape(-1, 3), sweep.intensity.reshape(-1)
+            if options.voxel_m is not None:
+                xyz, intensity = voxel_downsample(xyz, options.voxel_m, intensity)
+            points += int(np.count_nonzero(np.isfinite(xyz[:, 0])))
+            cloud = encode_pointcloud2(
+                xyz,
+                stamp_ns=stamp,
+                frame_id=SENSOR_FRAME,
+                intensity=intensity,
+                height=sweep.xyz.shape[0] if options.organized else 1,
+            )
+            writer.write(POINTS_TOPIC, "sensor_msgs/msg/PointCloud2", cloud, stamp)
+            if progress is not None:
+                progress.put(1)
+    stats = {k: v for k, v in world.stats().items() if k != "build_seconds"}  # keep bytes stable
+    truth = {
+        "session": plan.name,
+        "stamp_ns": traj.stamps_ns,
+        "T_world_sensor": T_world_sensor,
+        "world_stats": stats,
+    }
+    length = float(np.linalg.norm(np.diff(T_world_base[:, :3, 3], axis=0), axis=1).sum())
+    return SessionOutput(plan.name, log, len(traj.stamps_ns), points, length), truth
+
+
+def _plans(options: SimulateOptions, source: Trajectory) -> list[SessionPlan]:
+    return split_sessions(source, options.sessions, options.seed, overlap_m=options.overlap_m)
+
+
+def simulate(
+    options: SimulateOptions, out: Path, progress: Callable[[int, int], None] | None = None
+) -> list[SessionOutput]:
+    """Simulate every session into ``out`` (which must not hold a simulation already)."""
+    if options.organized and options.voxel_m is not None:
+        raise ConfigError(
+            "--organized and --voxel exclude each other: a voxelised cloud has no rows"
+        )
+    if (out / "simulation.json").exists():
+        raise OutputError(f"{out}: holds a simulation already; choose a new output directory")
+    out.mkdir(parents=True, exist_ok=True)
+    source = source_trajectory(options)
+    plans = _plans(options, source)
+    total = sum(len(session_poses(p, options).stamps_ns) for p in plans)
+    tasks = list(range(len(plans)))
+    results: list[tuple[SessionOutput, dict[str, Any]]] = []
+    if options.workers == 1 or len(plans) == 1:
+        done = 0
+        for i in tasks:
+            results.append(_write_session((options, i, out, None)))
+            done += len(session_poses(plans[i], options).stamps_ns)
+            if progress:
+                progress(done, total)
+    else:
+        results = _run_parallel(options, out, tasks, total, progress)
+    _write_truth(out, [r[1] for r in results])
+    _write_manifest(out, options, source, plans, [r[0] for r in results], results[0][1])
+    return [r[0] for r in results]
+
+
+def _run_parallel(
+    options: SimulateOptions,
+    out: Path,
+    tasks: list[int],
+    total: int,
+    progress: Callable[[int, int], None] | None,
+) -> list[tuple[SessionOutput, dict[str, Any]]]:
+    import multiprocessing as mp
+
+    ctx = mp.get_context("spawn")
+    with ctx.Manager() as manager:
+        queue = manager.Queue()
+        with ProcessPoolExecutor(
+            max_workers=min(options.workers, len(tasks)), mp_context=ctx
+        ) as pool:
+            futures = [pool.submit(_write_session, (options, i, out, queue)) for i in tasks]
+            done = 0
+            while done < total and not all(f.done() for f in futures):
+                try:
+                    done += queue.get(timeout=0.2)
+                except Exception:  # queue.Empty: poll the futures again
+                    continue
+                if progress:
+                    progress(done, total)
+            return [f.result() for f in futures]
+
+
+def _write_truth(out: Path, truths: list[dict[str, Any]]) -> None:
+    gt_dir = out / "ground_truth"
+    gt_dir.mkdir(exist_ok=True)
+    tables = []
+    for truth in truths:
+        t, q = to_translation_quaternion(truth["T_world_sensor"])
+        n = len(truth["stamp_ns"])
+        tables.append(
+            pa.table(
+                {
+                    "session": pa.array([truth["session"]] * n),
+                    "keyframe": pa.array(np.arange(n), pa.int32()),
+                    "stamp_ns": pa.array(truth["stamp_ns"], pa.int64()),
+                    "x": t[:, 0],
+                    "y": t[:, 1],
+                    "z": t[:, 2],
+                    "qx": q[:, 0],
+                    "qy": q[:, 1],
+                    "qz": q[:, 2],
+                    "qw": q[:, 3],
+                }
+            )
+        )
+        lines = [
+            f"{s / 1e9:.9f} " + " ".join(f"{v:.9f}" for v in (*tt, *qq))
+            for s, tt, qq in zip(truth["stamp_ns"].tolist(), t, q, strict=True)
+        ]
+        _atomic_text(
+            gt_dir / f"{truth['session']}.tum",
+            "# timestamp x y z qx qy qz qw (lidar in world)\n" + "\n".join(lines) + "\n",
+        )
+    tmp = gt_dir / ".ground_truth.parquet.tmp"
+    pq.write_table(pa.concat_tables(tables), tmp)
+    tmp.replace(gt_dir / "ground_truth.parquet")
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    tmp.replace(path)
+
+
+def _write_manifest(
+    out: Path,
+    options: SimulateOptions,
+    source: Trajectory,
+    plans: list[SessionPlan],
+    outputs: list[SessionOutput],
+    truth: dict[str, Any],
+) -> None:
+    overlaps = session_overlaps(plans, radius_m=5.0)
+    manifest = {
+        "seed": options.seed,
+        "options": json.loads(options.model_dump_json()),
+        "source_trajectory": {
+            "name": source.name,
+            "poses": len(source.stamps_ns),
+            "length_m": float(source.length_m),
+        },
+        "sessions": [
+            {
+                "name": o.name,
+                "log": o.log.name,
+                "clouds": o.clouds,
+                "points": o.points,
+                "length_m": o.length_m,
+                "reversed": p.reversed,
+                "lateral_offset_m": p.lateral_offset_m,
+            }
+            for o, p in zip(outputs, plans, strict=True)
+        ],
+        "overlap_poses_within_5m": overlaps.tolist(),
+        "world": truth["world_stats"],
+        "frames": {"odom": ODOM_FRAME, "base": BASE_FRAME, "sensor": SENSOR_FRAME},
+        "topics": {"points": POINTS_TOPIC, "odometry": ODOM_TOPIC, "tf_static": "/tf_static"},
+        "versions": package_versions(),
+    }
+    _atomic_text(out / "simulation.json", json.dumps(manifest, indent=2) + "\n")
+
+
+def remove_partial(out: Path) -> None:
+    """Delete a simulation directory left half-written (used by the CLI after an interrupt)."""
+    shutil.rmtree(out, ignore_errors=True)

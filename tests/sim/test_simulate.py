@@ -1,0 +1,132 @@
+"""``simulate`` end to end: every format ingests, same seed gives the same bytes, truth is true."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import pytest
+
+from gmld_logs.errors import ConfigError, OutputError
+from gmld_logs.geometry.se3 import from_translation_quaternion, inverse
+from gmld_logs.ingest.options import IngestOptions
+from gmld_logs.ingest.session import ingest_log
+from gmld_logs.sim.simulate import SimulateOptions, simulate
+from gmld_logs.sim.trajectory import procedural_road_network, road_polylines
+from gmld_logs.sim.world import build_world
+
+SMALL = {
+    "trajectory": "procedural",
+    "procedural_length_m": 400.0,
+    "sessions": 2,
+    "max_keyframes": 6,
+    "sensor": "vlp16",
+    "workers": 1,
+}
+
+
+def _digest(root: Path) -> dict[str, str]:
+    return {
+        str(p.relative_to(root)): hashlib.sha256(p.read_bytes()).hexdigest()
+        for p in sorted(root.rglob("*"))
+        if p.is_file()
+    }
+
+
+def _truth(out: Path) -> pl.DataFrame:
+    return pl.read_parquet(out / "ground_truth" / "ground_truth.parquet")
+
+
+@pytest.mark.parametrize("fmt", ["mcap", "ros2-sqlite3", "ros2-mcap", "ros1"])
+def test_every_format_ingests_and_matches_truth(tmp_path: Path, fmt: str) -> None:
+    options = SimulateOptions(**SMALL, format=fmt)  # type: ignore[arg-type]
+    outputs = simulate(options, tmp_path / "sim")
+    truth = _truth(tmp_path / "sim")
+    for out in outputs:
+        result = ingest_log(out.log, tmp_path / "work", IngestOptions())
+        assert result.counts.keyframes == out.clouds == 6
+        kf = pl.read_parquet(tmp_path / "work" / "keyframes" / f"{out.name}.parquet")
+        gt = truth.filter(pl.col("session") == out.name).sort("keyframe")
+        assert kf["stamp_ns"].to_list() == gt["stamp_ns"].to_list()
+        T = np.asarray(kf["T_odom_sensor"].to_list()).reshape(-1, 4, 4)
+        T_gt = from_translation_quaternion(
+            gt.select("x", "y", "z").to_numpy(), gt.select("qx", "qy", "qz", "qw").to_numpy()
+        )
+        # odometry drifts, but a 2 m step is within a few cm of the true one
+        step_err = inverse(inverse(T_gt[:-1]) @ T_gt[1:]) @ (inverse(T[:-1]) @ T[1:])
+        assert np.linalg.norm(step_err[:, :3, 3], axis=1).max() < 0.1
+        # the odom frame starts at the first base pose: the first sensor pose is the extrinsic
+        assert np.linalg.norm(T[0][:3, 3] - [-0.3, 0.0, 1.73]) < 1e-6
+
+
+def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path: Path) -> None:
+    a = simulate(SimulateOptions(**SMALL), tmp_path / "a")  # type: ignore[arg-type]
+    b = simulate(SimulateOptions(**{**SMALL, "workers": 2}), tmp_path / "b")  # type: ignore[arg-type]
+    simulate(SimulateOptions(**{**SMALL, "seed": 1}), tmp_path / "c")  # type: ignore[arg-type]
+    logs = [o.log.name for o in a]
+    da, db, dc = _digest(tmp_path / "a"), _digest(tmp_path / "b"), _digest(tmp_path / "c")
+    for name in [*logs, "ground_truth/ground_truth.parquet", "ground_truth/session_0.tum"]:
+        assert da[name] == db[name]
+        assert da[name] != dc[name]
+    assert [o.clouds for o in a] == [o.clouds for o in b]
+
+
+def test_points_placed_by_truth_land_on_the_world(tmp_path: Path) -> None:
+    options = SimulateOptions(**{**SMALL, "sensor": "hdl64", "max_keyframes": 2})  # type: ignore[arg-type]
+    outputs = simulate(options, tmp_path / "sim")
+    ingest_log(outputs[0].log, tmp_path / "work")
+    kf = pl.read_parquet(tmp_path / "work" / "keyframes" / "session_0.parquet")
+    gt = _truth(tmp_path / "sim").filter(pl.col("session") == "session_0").sort("keyframe")
+    source = procedural_road_network(options.seed, length=options.procedural_length_m)
+    world = build_world(options.world, road_polylines(source), options.seed)
+    import open3d as o3d
+
+    for row, pts in enumerate(kf["points"].to_list()):
+        T = from_translation_quaternion(
+            gt.select("x", "y", "z").to_numpy()[row],
+            gt.select("qx", "qy", "qz", "qw").to_numpy()[row],
+        )
+        p = np.asarray(pts) @ T[:3, :3].T + T[:3, 3]
+        d = world.scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
+        assert len(p) > 50_000
+        assert np.quantile(d, 0.99) < 0.08  # range noise sigma 0.02 m along the ray
+
+
+def test_sessions_overlap_and_manifest(tmp_path: Path) -> None:
+    simulate(
+        SimulateOptions(
+            **{
+                **SMALL,
+                "max_keyframes": None,
+                "sessions": 3,  # type: ignore[arg-type]
+                "keyframe_spacing_m": 10.0,
+            }
+        ),
+        tmp_path / "sim",
+    )
+    manifest = json.loads((tmp_path / "sim" / "simulation.json").read_text())
+    overlaps = np.asarray(manifest["overlap_poses_within_5m"])
+    assert overlaps.shape == (3, 3)
+    off = overlaps + overlaps.T
+    np.fill_diagonal(off, 0)
+    assert (off.sum(axis=1) > 0).all()  # each session overlaps another
+    assert any(s["reversed"] for s in manifest["sessions"])
+
+
+def test_refuses_existing_simulation_and_bad_options(tmp_path: Path) -> None:
+    simulate(SimulateOptions(**SMALL), tmp_path / "sim")  # type: ignore[arg-type]
+    with pytest.raises(OutputError, match="holds a simulation already"):
+        simulate(SimulateOptions(**SMALL), tmp_path / "sim")  # type: ignore[arg-type]
+    with pytest.raises(ConfigError, match="exclude each other"):
+        simulate(
+            SimulateOptions(**{**SMALL, "organized": True, "voxel_m": 0.2}),  # type: ignore[arg-type]
+            tmp_path / "other",
+        )
+    with pytest.raises(ConfigError, match="no such file"):
+        simulate(
+            SimulateOptions(**{**SMALL, "trajectory": str(tmp_path / "none.txt")}),  # type: ignore[arg-type]
+            tmp_path / "third",
+        )
