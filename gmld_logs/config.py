@@ -22,6 +22,19 @@ def validation_message(err: ValidationError, where: str) -> str:
     return f"{where}: {key}: {first['msg']}"
 
 
+def read_section(path: Path, section: str) -> dict[str, Any]:
+    """The mapping under ``section`` of the YAML file at ``path`` (``ConfigError`` if none)."""
+    try:
+        loaded = yaml.safe_load(Path(path).read_text())
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read the configuration ({err.strerror})") from err
+    except yaml.YAMLError as err:
+        raise ConfigError(f"{path}: not valid YAML ({' '.join(str(err).split())})") from err
+    if not isinstance(loaded, dict) or not isinstance(loaded.get(section), dict):
+        raise ConfigError(f"{path}: expected a mapping under the key {section!r}")
+    return dict(loaded[section])
+
+
 def load_stage_config(
     path: Path | None, section: str, model: type[Model], overrides: dict[str, Any]
 ) -> Model:
@@ -29,17 +42,7 @@ def load_stage_config(
 
     ``None`` values in ``overrides`` mean "not given" and leave the file's value in place.
     """
-    values: dict[str, Any] = {}
-    if path is not None:
-        try:
-            loaded = yaml.safe_load(Path(path).read_text())
-        except OSError as err:
-            raise ConfigError(f"{path}: cannot read the configuration ({err.strerror})") from err
-        except yaml.YAMLError as err:
-            raise ConfigError(f"{path}: not valid YAML ({err})") from err
-        if not isinstance(loaded, dict) or not isinstance(loaded.get(section), dict):
-            raise ConfigError(f"{path}: expected a mapping under the key {section!r}")
-        values.update(loaded[section])
+    values = read_section(path, section) if path is not None else {}
     values.update({k: v for k, v in overrides.items() if v is not None})
     try:
         return model(**values)

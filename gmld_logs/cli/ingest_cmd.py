@@ -20,6 +20,9 @@ from rich.table import Table
 
 from gmld_logs.errors import ConfigError
 
+# IngestOptions fields whose command-line flag is not the field name.
+FLAGS = {"pose_tolerance_s": "--pose-tolerance"}
+
 
 def ingest(
     logs: Annotated[list[Path], typer.Argument(help="Session logs: .mcap, .bag, ROS 2 bag dirs.")],
@@ -40,8 +43,9 @@ def ingest(
         typer.Option(help="Sensor frame name for clouds published in the odometry frame."),
     ] = None,
     pose_tolerance: Annotated[
-        float, typer.Option(help="Seconds within which bracketing poses are interpolated.")
-    ] = 0.1,
+        float | None,
+        typer.Option(help="Seconds within which bracketing poses are interpolated [0.1]."),
+    ] = None,
     keyframe_distance: Annotated[
         float | None,
         typer.Option(help="Select keyframes from raw scans: after moving this far (m)."),
@@ -52,6 +56,10 @@ def ingest(
     pose_graph: Annotated[
         Path | None, typer.Option(help="g2o pose graph of the session (one log only).")
     ] = None,
+    config: Annotated[
+        Path | None,
+        typer.Option(help="Stage configuration (pipelines/ingest.yaml); flags given win."),
+    ] = None,
 ) -> int:
     """Read keyframe clouds, poses and tf from each log into WORK/{sessions,keyframes,edges,tf}/.
 
@@ -59,23 +67,34 @@ def ingest(
     """
     from pydantic import ValidationError
 
+    from gmld_logs.config import read_section, validation_message
     from gmld_logs.ingest.options import IngestOptions
     from gmld_logs.ingest.session import ingest_log, session_id
 
+    flags = {
+        "points_topic": points_topic,
+        "pose_topic": pose_topic,
+        "pose_frame": pose_frame,
+        "sensor_frame": sensor_frame,
+        "pose_tolerance_s": pose_tolerance,
+        "keyframe_distance": keyframe_distance,
+        "keyframe_angle": keyframe_angle,
+        "pose_graph": pose_graph,
+    }
+    given = {k: v for k, v in flags.items() if v is not None}
+    from_file = read_section(config, "ingest") if config is not None else {}
     try:
-        options = IngestOptions(
-            points_topic=points_topic,
-            pose_topic=pose_topic,
-            pose_frame=pose_frame,
-            sensor_frame=sensor_frame,
-            pose_tolerance_s=pose_tolerance,
-            keyframe_distance=keyframe_distance,
-            keyframe_angle=keyframe_angle,
-            pose_graph=pose_graph,
-        )
+        options = IngestOptions(**{**from_file, **given})
     except ValidationError as err:
         first = err.errors()[0]
-        raise ConfigError(f"--{str(first['loc'][0]).replace('_', '-')}: {first['msg']}") from err
+        field = str(first["loc"][0]) if first["loc"] else ""
+        if field not in given and config is not None:
+            raise ConfigError(validation_message(err, f"{config} [ingest]")) from err
+        flag = FLAGS.get(field, "--" + field.replace("_", "-"))
+        raise ConfigError(
+            f"{flag} {first['input']}: {first['msg'].lower()}; see 'gmld ingest --help'"
+        ) from err
+    pose_graph = options.pose_graph
     if pose_graph is not None and len(logs) != 1:
         raise ConfigError("--pose-graph belongs to one session: ingest that log on its own")
     names = [session_id(p.absolute()) for p in logs]

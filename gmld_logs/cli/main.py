@@ -7,11 +7,15 @@ import tempfile
 import traceback
 from pathlib import Path
 
-import click
 import typer
 from rich.console import Console
 
-from gmld_logs.cli import ingest_cmd, inspect_cmd
+try:  # recent typer (0.29 here) raises the exceptions of its own vendored copy of click
+    from typer._click.exceptions import ClickException
+except ImportError:  # pragma: no cover - older typer on click itself
+    from click.exceptions import ClickException  # type: ignore[assignment]
+
+from gmld_logs.cli import ingest_cmd, inspect_cmd, simulate_cmd
 from gmld_logs.errors import GmldError
 
 app = typer.Typer(
@@ -23,8 +27,14 @@ app = typer.Typer(
 )
 app.command("inspect")(inspect_cmd.inspect)
 app.command("ingest")(ingest_cmd.ingest)
+app.command("simulate")(simulate_cmd.simulate)
 
 INTERNAL_ERROR = 70
+
+
+def one_line(text: str) -> str:
+    """``text`` with its line breaks and runs of blanks folded into single spaces."""
+    return " ".join(text.split())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -35,19 +45,23 @@ def main(argv: list[str] | None = None) -> int:
             args=argv if argv is not None else sys.argv[1:], prog_name="gmld", standalone_mode=False
         )
     except GmldError as err:
-        err_console.print(f"gmld: error: {err}", markup=False)
+        err_console.print(f"gmld: error: {one_line(str(err))}", markup=False)
         return err.exit_code
-    except click.exceptions.Abort:
+    except typer.Abort:
         err_console.print("gmld: aborted", markup=False)
         return 130
-    except click.ClickException as err:
-        err.show()
+    except ClickException as err:  # bad or missing option or argument: one line, no usage
+        message = one_line(err.format_message()).rstrip(".")
+        if message:  # empty for a bare command whose help was printed instead
+            ctx = getattr(err, "ctx", None)
+            hint = f"; see '{ctx.command_path} --help'" if ctx is not None else ""
+            err_console.print(f"gmld: error: {message}{hint}", markup=False)
         return err.exit_code
     except Exception as err:  # a bug of ours: keep the traceback for the report, show one line
         log = Path(tempfile.gettempdir()) / "gmld-crash.log"
         log.write_text(traceback.format_exc())
         err_console.print(
-            f"gmld: internal error ({type(err).__name__}: {err}); traceback in "
+            f"gmld: internal error ({type(err).__name__}: {one_line(str(err))}); traceback in "
             f"{log}; please report it",
             markup=False,
         )

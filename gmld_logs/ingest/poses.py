@@ -10,7 +10,7 @@ from numpy.typing import NDArray
 
 from gmld_logs.errors import LogContentError
 from gmld_logs.geometry.se3 import interpolate
-from gmld_logs.io.ros_poses import pose_samples, transform_records
+from gmld_logs.io.ros_poses import InvalidPoseError, pose_samples, transform_records
 from gmld_logs.io.source import LogSource, MessageDecodeError
 from gmld_logs.records import PoseTrack, RawMessage, TransformRecord
 
@@ -42,13 +42,19 @@ def read_poses(
             bad += 1
             first_error = first_error or f"{raw.topic} at {raw.log_time_ns}: {err}"
             continue
-        if raw.topic == pose_topic:
-            if pose_type == "nav_msgs/msg/Path":
-                last_path = pose_samples(pose_type, msg)  # a growing path: the last one holds all
+        try:
+            if raw.topic == pose_topic:
+                found = pose_samples(pose_type, msg)
+                if pose_type == "nav_msgs/msg/Path":
+                    last_path = found  # a growing path: the last message holds all poses
+                else:
+                    samples.extend(found)
             else:
-                samples.extend(pose_samples(pose_type, msg))
-        else:
-            transforms.extend(transform_records(msg, is_static=raw.topic.endswith("tf_static")))
+                is_static = raw.topic.endswith("tf_static")
+                transforms.extend(transform_records(msg, is_static=is_static))
+        except InvalidPoseError as err:
+            bad += 1
+            first_error = first_error or f"{raw.topic} at {raw.log_time_ns}: {err}"
     if pose_type == "nav_msgs/msg/Path":
         samples = last_path
     if not samples:

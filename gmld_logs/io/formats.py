@@ -9,11 +9,10 @@ from pathlib import Path
 
 from gmld_logs.errors import LogReadError
 from gmld_logs.io.mcap_log import MCAP_MAGIC, McapLog
-from gmld_logs.io.rosbag_log import HINTS, RosbagLog
-from gmld_logs.io.source import LIBRARY_READ_ERRORS, LogSource
+from gmld_logs.io.rosbag_log import HINTS, SQLITE_MAGIC, RosbagLog
+from gmld_logs.io.source import LIBRARY_READ_ERRORS, LogSource, describe
 
 ROS1_MAGIC = b"#ROSBAG V2.0\n"
-SQLITE_MAGIC = b"SQLite format 3\x00"
 
 
 def _magic(path: Path, size: int = 16) -> bytes:
@@ -105,7 +104,7 @@ def open_source(path: Path) -> LogSource:
     except LIBRARY_READ_ERRORS as err:
         hint = HINTS.get(fmt.name, "the file may be truncated or corrupted")
         raise LogReadError(
-            f"{path}: cannot open as {fmt.description} ({type(err).__name__}: {err}); {hint}"
+            f"{path}: cannot open as {fmt.description} ({describe(err)}); {hint}"
         ) from err
 
 

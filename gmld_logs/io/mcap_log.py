@@ -6,10 +6,15 @@ file; a channel without a schema falls back to the ROS 2 Humble definitions of i
 
 from __future__ import annotations
 
+import io
+import os
+import struct
+import zlib
 from collections.abc import Collection, Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from mcap.exceptions import EndOfFile
 from mcap.reader import NonSeekingReader, SeekingReader
 from mcap.records import Schema
 from mcap.summary import Summary
@@ -17,11 +22,12 @@ from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_
 from rosbags.typesys.store import Typestore
 
 from gmld_logs.errors import LogReadError
-from gmld_logs.io.source import LIBRARY_READ_ERRORS, MessageDecodeError
+from gmld_logs.io.source import LIBRARY_READ_ERRORS, MessageDecodeError, describe
 from gmld_logs.io.typestore import ros2_typestore
 from gmld_logs.records import LogInfo, RawMessage, TopicInfo
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
+FOOTER_RECORD_SIZE = 1 + 8 + 8 + 8 + 4  # opcode, length, summary_start, summary_offset_start, crc
 READ_HINT = "the file may be truncated or corrupted; `mcap recover` can salvage what is readable"
 
 
@@ -31,6 +37,23 @@ def ros2_type_name(name: str) -> str:
     return f"{parts[0]}/msg/{parts[1]}" if len(parts) == 2 else name
 
 
+class _BoundedFile(io.BufferedReader):
+    """A read-only file that refuses reads past its end instead of allocating for them.
+
+    The mcap library reads a record with ``read(length)`` for the length the record declares;
+    a corrupted length (up to 2**64) would otherwise allocate that much memory before failing.
+    """
+
+    def __init__(self, path: Path) -> None:
+        super().__init__(io.FileIO(path, "r"))
+        self._size = os.fstat(self.fileno()).st_size
+
+    def read(self, size: int | None = -1, /) -> bytes:
+        if size is not None and size > self._size - self.tell():
+            raise EndOfFile(f"a record of {size} bytes runs past the end of the file")
+        return super().read(size)
+
+
 class McapLog:
     """An MCAP file opened read-only."""
 
@@ -38,7 +61,7 @@ class McapLog:
 
     def __init__(self, path: Path) -> None:
         self.path = path
-        self._file: IO[bytes] = path.open("rb")
+        self._file: IO[bytes] = _BoundedFile(path)
         try:
             if self._file.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
                 raise LogReadError(f"{path}: not an MCAP file (bad magic bytes); check the path")
@@ -50,9 +73,30 @@ class McapLog:
         self._typestore: Typestore | None = None
         self._info: LogInfo | None = None
 
+    def _summary_crc_ok(self) -> bool:
+        """Whether the footer's summary CRC matches (mcap does not check it); True when unset.
+
+        The CRC covers the summary section and the footer up to its ``summary_crc`` field.
+        """
+        size = os.fstat(self._file.fileno()).st_size
+        footer_at = size - len(MCAP_MAGIC) - FOOTER_RECORD_SIZE
+        if footer_at < len(MCAP_MAGIC):
+            return True  # too short for a footer: the reader reports that
+        self._file.seek(footer_at)
+        footer = self._file.read(FOOTER_RECORD_SIZE)
+        summary_start, _, crc = struct.unpack_from("<QQI", footer, 9)
+        if crc == 0 or not len(MCAP_MAGIC) <= summary_start <= footer_at:
+            return crc == 0 or summary_start == 0
+        self._file.seek(summary_start)
+        covered = self._file.read(size - len(MCAP_MAGIC) - 4 - summary_start)
+        return zlib.crc32(covered) == crc
+
     def _read_summary(self) -> Summary | None:
         """The summary section if the file has a complete one, else ``None`` (then we stream)."""
         try:
+            if not self._summary_crc_ok():
+                return None  # a corrupted summary: stream the (chunk-CRC-checked) data instead
+            self._file.seek(0)
             summary = SeekingReader(self._file, validate_crcs=True).get_summary()
         except LIBRARY_READ_ERRORS:
             return None  # no footer or summary: messages are read by streaming the data section
@@ -64,9 +108,7 @@ class McapLog:
         return summary if indexed <= set(summary.channels) else None
 
     def _fail(self, err: BaseException) -> LogReadError:
-        return LogReadError(
-            f"{self.path}: cannot read MCAP data ({type(err).__name__}: {err}); {READ_HINT}"
-        )
+        return LogReadError(f"{self.path}: cannot read MCAP data ({describe(err)}); {READ_HINT}")
 
     def info(self) -> LogInfo:
         """Topics with types and counts: from the summary statistics, else by scanning the file."""
@@ -136,7 +178,8 @@ class McapLog:
         except LIBRARY_READ_ERRORS as err:
             raise self._fail(err) from err
         finally:
-            self._file.seek(0)
+            if not self._file.closed:  # an abandoned generator is closed after the log
+                self._file.seek(0)
 
     def _register(self, schema: Schema | None) -> None:
         if self._typestore is None:
@@ -166,7 +209,7 @@ class McapLog:
         try:
             return store.deserialize_cdr(bytes(message.data), message.msgtype)
         except LIBRARY_READ_ERRORS as err:
-            raise MessageDecodeError(f"{type(err).__name__}: {err}") from err
+            raise MessageDecodeError(describe(err)) from err
 
     def close(self) -> None:
         """Close the file."""

@@ -27,9 +27,20 @@ def frame_name(frame_id: str) -> str:
     return frame_id.lstrip("/")
 
 
+class InvalidPoseError(ValueError):
+    """A pose or transform that is no rigid motion (zero or non-finite quaternion, NaN position)."""
+
+
+def _matrix(translation: NDArray[np.float64], quat: NDArray[np.float64]) -> NDArray[np.float64]:
+    norm = float(np.linalg.norm(quat))
+    if not (np.isfinite(translation).all() and np.isfinite(norm) and norm > 1e-6):
+        raise InvalidPoseError(f"not a rigid pose: translation {translation}, quaternion {quat}")
+    return from_translation_quaternion(translation, quat)
+
+
 def _pose_matrix(pose: Any) -> NDArray[np.float64]:
     p, q = pose.position, pose.orientation
-    return from_translation_quaternion(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
+    return _matrix(np.array([p.x, p.y, p.z]), np.array([q.x, q.y, q.z, q.w]))
 
 
 def _covariance(values: Any) -> NDArray[np.float64]:
@@ -94,7 +105,7 @@ def transform_records(msg: Any, is_static: bool) -> list[TransformRecord]:
     out = []
     for tf in msg.transforms:
         t, q = tf.transform.translation, tf.transform.rotation
-        T = from_translation_quaternion(np.array([t.x, t.y, t.z]), np.array([q.x, q.y, q.z, q.w]))
+        T = _matrix(np.array([t.x, t.y, t.z]), np.array([q.x, q.y, q.z, q.w]))
         out.append(
             TransformRecord(
                 header_stamp_ns(tf),

@@ -14,7 +14,7 @@ import os
 import shutil
 from collections.abc import Callable
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -234,15 +234,38 @@ def _plans(options: SimulateOptions, source: Trajectory) -> list[SessionPlan]:
 def simulate(
     options: SimulateOptions, out: Path, progress: Callable[[int, int], None] | None = None
 ) -> list[SessionOutput]:
-    """Simulate every session into ``out`` (which must not hold a simulation already)."""
+    """Simulate every session into ``out``, a new or empty directory.
+
+    Everything is written into a hidden sibling directory first and renamed onto ``out`` at the
+    end, so an interrupted simulation leaves nothing that looks complete.
+    """
     if options.organized and options.voxel_m is not None:
         raise ConfigError(
             "--organized and --voxel exclude each other: a voxelised cloud has no rows"
         )
-    if (out / "simulation.json").exists():
-        raise OutputError(f"{out}: holds a simulation already; choose a new output directory")
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+        raise OutputError(f"{out}: exists and is not empty; choose a new output directory")
     source = source_trajectory(options)
+    final, out = out, out.with_name(f".{out.name}.partial-{os.getpid()}")
+    shutil.rmtree(out, ignore_errors=True)
+    out.mkdir(parents=True)
+    try:
+        results = _simulate_into(options, out, source, progress)
+    except BaseException:
+        shutil.rmtree(out, ignore_errors=True)
+        raise
+    if final.exists():
+        final.rmdir()
+    out.rename(final)
+    return [replace(r, log=final / r.log.name) for r in results]
+
+
+def _simulate_into(
+    options: SimulateOptions,
+    out: Path,
+    source: Trajectory,
+    progress: Callable[[int, int], None] | None,
+) -> list[SessionOutput]:
     plans = _plans(options, source)
     total = sum(len(session_poses(p, options).stamps_ns) for p in plans)
     tasks = list(range(len(plans)))
@@ -366,8 +389,3 @@ def _write_manifest(
         "versions": package_versions(),
     }
     _atomic_text(out / "simulation.json", json.dumps(manifest, indent=2) + "\n")
-
-
-def remove_partial(out: Path) -> None:
-    """Delete a simulation directory left half-written (used by the CLI after an interrupt)."""
-    shutil.rmtree(out, ignore_errors=True)

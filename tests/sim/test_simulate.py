@@ -118,7 +118,7 @@ def test_sessions_overlap_and_manifest(tmp_path: Path) -> None:
 
 def test_refuses_existing_simulation_and_bad_options(tmp_path: Path) -> None:
     simulate(SimulateOptions(**SMALL), tmp_path / "sim")  # type: ignore[arg-type]
-    with pytest.raises(OutputError, match="holds a simulation already"):
+    with pytest.raises(OutputError, match="exists and is not empty"):
         simulate(SimulateOptions(**SMALL), tmp_path / "sim")  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match="exclude each other"):
         simulate(
