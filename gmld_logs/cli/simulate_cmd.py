@@ -32,8 +32,11 @@ def simulate(
     voxel: Annotated[float | None, typer.Option(help="Voxel-average clouds (m).")] = None,
     max_keyframes: Annotated[int | None, typer.Option(help="Cap per session.")] = None,
     drift: Annotated[
-        float, typer.Option(help="Odometry translation error, fraction of distance per step.")
+        float, typer.Option(help="Odometry translation noise per axis, fraction of each step.")
     ] = 0.007,
+    drift_yaw: Annotated[
+        float, typer.Option(help="Heading random walk of the odometry, deg per sqrt(m).")
+    ] = 0.06,
     workers: Annotated[int, typer.Option(help="Processes.")] = 2,
 ) -> int:
     """Ray-cast a LiDAR along a drive through a procedural world and write one log per session.
@@ -63,6 +66,7 @@ def simulate(
             voxel_m=voxel,
             max_keyframes=max_keyframes,
             drift_translation_frac=drift,
+            drift_yaw_deg_per_sqrt_m=drift_yaw,
             workers=workers,
         )
     except ValidationError as err:

@@ -130,3 +130,55 @@ def test_refuses_existing_simulation_and_bad_options(tmp_path: Path) -> None:
             SimulateOptions(**{**SMALL, "trajectory": str(tmp_path / "none.txt")}),  # type: ignore[arg-type]
             tmp_path / "third",
         )
+
+
+def test_all_scans_at_10hz_then_ingest_selects_keyframes(tmp_path: Path) -> None:
+    options = SimulateOptions(
+        **{
+            **SMALL,
+            "all_scans": True,
+            "max_keyframes": 40,  # type: ignore[arg-type]
+            "sessions": 1,
+        }
+    )
+    (out,) = simulate(options, tmp_path / "sim")
+    truth = _truth(tmp_path / "sim")
+    assert np.all(np.diff(truth["stamp_ns"].to_numpy()) == 100_000_000)  # every 10 Hz scan
+    result = ingest_log(out.log, tmp_path / "work", IngestOptions(keyframe_distance=2.0))
+    assert result.counts.clouds_read == 40
+    kf = pl.read_parquet(tmp_path / "work" / "keyframes" / "session_0.parquet")
+    T = np.asarray(kf["T_odom_sensor"].to_list()).reshape(-1, 4, 4)
+    steps = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
+    assert 2 <= len(kf) < 40
+    assert steps.min() > 2.0
+    assert result.counts.skipped_by_selection == 40 - len(kf)
+
+
+def test_cli_simulate_then_inspect(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from gmld_logs.cli.main import main
+
+    code = main(
+        [
+            "simulate",
+            "--trajectory",
+            "procedural",
+            "--sessions",
+            "2",
+            "--max-keyframes",
+            "3",
+            "--sensor",
+            "vlp16",
+            "--format",
+            "ros2-sqlite3",
+            "--workers",
+            "1",
+            "-o",
+            str(tmp_path / "sim"),
+        ]
+    )
+    assert code == 0
+    assert "session_1" in capsys.readouterr().out
+    assert main(["inspect", "--json", str(tmp_path / "sim" / "session_0")]) == 0
+    report = json.loads(capsys.readouterr().out)[0]
+    assert report["ingest"]["points_topic"] == "/lidar/points"
+    assert {t["name"]: t["count"] for t in report["topics"]}["/odometry"] == 3
