@@ -27,3 +27,7 @@ class ConfigError(GmldError):
 
 class OutputError(GmldError):
     """An output cannot be written."""
+
+
+class StageError(GmldError):
+    """A pipeline stage cannot run on the work directory it was given."""

@@ -3,7 +3,7 @@
 # Types: string, bool, int32, int64, float32, float64, list<T>, T[n] (fixed-size list).
 # Transforms are row-major 4x4 (16 values), named T_target_source. 6x6 information matrices are
 # row-major (36 values) in the tangent order [tx, ty, tz, rx, ry, rz] (rotation vector; ROS order).
-version: 1
+version: 2
 tables:
   sessions:
     description: One row per ingested log (a mapping session) and what reading it found.
@@ -62,3 +62,17 @@ tables:
       - {name: child_frame, type: string, doc: Child frame.}
       - {name: is_static, type: bool, doc: From /tf_static.}
       - {name: T_parent_child, type: "float64[16]", doc: Transform.}
+  descriptors:
+    description: "Per keyframe: keypoints and local descriptors (written by `gmld describe`)."
+    columns:
+      - {name: session, type: string, doc: Session id.}
+      - {name: keyframe, type: int32, doc: Keyframe index in the session.}
+      - {name: stamp_ns, type: int64, doc: The keyframe's stamp.}
+      - {name: method, type: string, doc: "gmld (the learned model) or fpfh (the classical baseline)."}
+      - {name: model_id, type: string, doc: Hash of the weights and configuration that made the row.}
+      - {name: num_keypoints, type: int32, doc: Keypoints n.}
+      - {name: descriptor_dim, type: int32, doc: Descriptor length D (256 for gmld, 33 for fpfh).}
+      - {name: keypoints, type: "list<float32[3]>", doc: Keypoints in the sensor frame (m).}
+      - {name: descriptors, type: list<float32>, doc: "n x D descriptors, row-major; L2-normalised for gmld."}
+      - {name: covariances, type: "list<float32[9]>", doc: Covariance of the 20 nearest dense points of each keypoint.}
+      - {name: normals, type: "list<float32[3]>", doc: Surface normal per keypoint (toward the sensor).}

@@ -1,0 +1,62 @@
+"""Model and training configurations (pydantic, ``extra="forbid"``), read from pipelines/*.yaml."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from pydantic import BaseModel, ConfigDict, Field
+
+
+class ModelConfig(BaseModel):
+    """Architecture of the descriptor network; stored inside every checkpoint."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    voxel: float = Field(0.3, gt=0, description="Input voxel size (m).")
+    num_stages: int = Field(4, ge=2, description="Backbone stages (voxel doubles per stage).")
+    init_dim: int = Field(32, ge=4, description="Backbone width of the first stage.")
+    dense_dim: int = Field(64, ge=4, description="Decoder feature width at stage 1.")
+    kernel_size: int = 15
+    radius_factor: float = Field(4.25, gt=0, description="Conv radius / stage voxel.")
+    sigma_factor: float = Field(2.0, gt=0, description="Kernel extent / stage voxel.")
+    neighbor_limits: list[int] = Field(default_factory=lambda: [24, 24, 24, 24])
+    keypoint_k: int = Field(64, ge=4, description="Dense neighbours per sparse point.")
+    keypoint_dilation: int = Field(2, ge=1, description="Training: k of dilation*k at random.")
+    descriptor_dim: int = Field(256, ge=8)
+    heads: int = Field(4, ge=1)
+    layers: int = Field(3, ge=0, description="Self-attention layers.")
+    use_keypoints: bool = Field(True, description="False: the 'without keypoints' ablation.")
+    use_plane: bool = Field(True, description="False: GeoTransformer embeddings only.")
+    covariance_k: int = Field(20, ge=3, description="Dense points per keypoint covariance.")
+
+
+class TrainConfig(BaseModel):
+    """A training run: data, schedule, losses, checkpoints."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    model: ModelConfig = Field(default_factory=ModelConfig)
+    train_data: list[Path] = Field(default_factory=lambda: [Path("data/train")])
+    val_data: list[Path] = Field(default_factory=lambda: [Path("data/val")])
+    out: Path = Path("runs/default")
+    seed: int = 0
+    steps: int = Field(20000, ge=1)
+    lr: float = Field(1e-3, gt=0)
+    lr_decay: float = Field(0.95, gt=0, le=1, description="Exponential decay factor ...")
+    lr_decay_every: int = Field(1000, ge=1, description="... applied every this many steps.")
+    pair_max_distance: float = Field(10.0, gt=0, description="Training pairs: sensors this close.")
+    pair_min_overlap: float = Field(0.3, ge=0, le=1)
+    crop_radius: float | None = Field(40.0, description="Train on points within this radius.")
+    max_points: int | None = Field(12000, description="... and at most this many (random).")
+    augment: bool = True
+    positive_radius: float = Field(2.4, gt=0, description="Keypoint patch radius r (m).")
+    overlap_threshold: float = Field(0.3, gt=0, description="Patch points this close overlap.")
+    num_correspondences: int = Field(256, ge=3, description="s: correspondences for SVD.")
+    loss_circle: float = 1.0
+    loss_transform: float = 1.0
+    loss_chamfer: float = 1.0
+    checkpoint_every: int = Field(100, ge=1)
+    val_every: int = Field(500, ge=1)
+    val_pairs: int = Field(100, ge=1)
+    device: str = "cpu"
+    threads: int | None = Field(None, description="torch CPU threads (default: all cores).")

@@ -1,0 +1,1 @@
+"""Pipeline stages on a work directory: describe -> candidates -> verify -> optimize."""

@@ -1,0 +1,153 @@
+"""The describe stage: keypoints and local descriptors for every keyframe of a work directory.
+
+Reads ``WORK/keyframes/<session>.parquet``, writes ``WORK/descriptors/<session>-<method>.parquet``.
+A keyframe already described by the same model (``model_id``) is kept, not recomputed.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+from numpy.typing import NDArray
+
+from gmld_logs.errors import StageError
+from gmld_logs.tables import TableWriter, points_column, read_table
+
+Progress = Callable[[int, int], None]
+
+
+@dataclass(frozen=True)
+class KeyframeDescription:
+    """What a describer finds in one keyframe (sensor frame)."""
+
+    keypoints: NDArray[np.float32]  # (n, 3)
+    descriptors: NDArray[np.float32]  # (n, D)
+    covariances: NDArray[np.float32]  # (n, 3, 3)
+    normals: NDArray[np.float32]  # (n, 3)
+
+
+class Describer(Protocol):
+    """A descriptor method: the learned model or a classical baseline."""
+
+    method: str
+    model_id: str
+
+    def describe(self, points: NDArray[np.float32]) -> KeyframeDescription:
+        """Keypoints and descriptors of one keyframe's points."""
+        ...
+
+
+def descriptors_path(work: Path, session: str, method: str) -> Path:
+    """Where the descriptors of ``session`` by ``method`` live."""
+    return work / "descriptors" / f"{session}-{method}.parquet"
+
+
+def _previous(path: Path, model_id: str) -> dict[int, pa.Table]:
+    if not path.exists():
+        return {}
+    table = read_table("descriptors", path)
+    same = table.filter(pc.equal(table["model_id"], model_id))
+    return {int(k): same.slice(i, 1) for i, k in enumerate(same["keyframe"].to_pylist())}
+
+
+def _row(
+    session: str, keyframe: int, stamp: int, describer: Describer, found: KeyframeDescription
+) -> pa.Table:
+    n, dim = found.descriptors.shape
+    flat = pa.array(found.descriptors.astype(np.float32).reshape(-1))
+    return pa.table(
+        {
+            "session": [session],
+            "keyframe": pa.array([keyframe], pa.int32()),
+            "stamp_ns": pa.array([stamp], pa.int64()),
+            "method": [describer.method],
+            "model_id": [describer.model_id],
+            "num_keypoints": pa.array([n], pa.int32()),
+            "descriptor_dim": pa.array([dim], pa.int32()),
+            "keypoints": points_column([found.keypoints.astype(np.float32)]),
+            "descriptors": pa.ListArray.from_arrays(pa.array([0, len(flat)], pa.int32()), flat),
+            "covariances": pa.ListArray.from_arrays(
+                pa.array([0, n], pa.int32()),
+                pa.FixedSizeListArray.from_arrays(
+                    pa.array(found.covariances.astype(np.float32).reshape(-1)), 9
+                ),
+            ),
+            "normals": points_column([found.normals.astype(np.float32)]),
+        }
+    )
+
+
+def describe_session(
+    work: Path, session: str, describer: Describer, progress: Progress | None = None
+) -> tuple[int, int]:
+    """Describe every keyframe of ``session``; returns ``(described now, reused)``."""
+    kf_path = work / "keyframes" / f"{session}.parquet"
+    if not kf_path.exists():
+        raise StageError(f"{kf_path}: no such keyframes table; run `gmld ingest` first")
+    out = descriptors_path(work, session, describer.method)
+    previous = _previous(out, describer.model_id)
+    keyframes = pq.ParquetFile(kf_path)
+    total = keyframes.metadata.num_rows
+    writer = TableWriter("descriptors", out)
+    done = new = 0
+    try:
+        for batch in keyframes.iter_batches(
+            columns=["keyframe", "stamp_ns", "points"], batch_size=16
+        ):
+            for keyframe, stamp, pts in zip(
+                batch["keyframe"].to_pylist(),
+                batch["stamp_ns"].to_pylist(),
+                batch["points"],
+                strict=True,
+            ):
+                if keyframe in previous:
+                    writer.write(previous[keyframe])
+                else:
+                    points = np.asarray(pts.values.flatten().to_numpy(), np.float32).reshape(-1, 3)
+                    writer.write(
+                        _row(session, keyframe, stamp, describer, describer.describe(points))
+                    )
+                    new += 1
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+    except BaseException:
+        writer.close(ok=False)
+        raise
+    writer.close()
+    return new, done - new
+
+
+def read_descriptions(path: Path) -> list[tuple[int, KeyframeDescription]]:
+    """``(keyframe, description)`` for every row of a descriptors table."""
+    table = read_table("descriptors", path)
+    out = []
+    for row in range(table.num_rows):
+        n = table["num_keypoints"][row].as_py()
+        dim = table["descriptor_dim"][row].as_py()
+
+        def values(col: str, row: int = row) -> NDArray[np.float32]:
+            values = table[col][row].values
+            while pa.types.is_nested(values.type):
+                values = values.flatten()
+            return np.asarray(values.to_numpy(), np.float32)
+
+        out.append(
+            (
+                table["keyframe"][row].as_py(),
+                KeyframeDescription(
+                    values("keypoints").reshape(n, 3),
+                    values("descriptors").reshape(n, dim),
+                    values("covariances").reshape(n, 3, 3),
+                    values("normals").reshape(n, 3),
+                ),
+            )
+        )
+    return out

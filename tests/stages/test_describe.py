@@ -1,0 +1,87 @@
+"""The describe stage: rows per keyframe, reuse of what the same model described, FPFH."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gmld_logs.errors import StageError
+from gmld_logs.ingest.session import ingest_log
+from gmld_logs.sim.simulate import SimulateOptions, simulate
+from gmld_logs.stages.describe import (
+    KeyframeDescription,
+    describe_session,
+    descriptors_path,
+    read_descriptions,
+)
+from gmld_logs.stages.fpfh import FPFH_DIM, FpfhDescriber
+
+
+class CountingDescriber:
+    """Keypoints = the first points; descriptors = their coordinates; counts its calls."""
+
+    method = "counting"
+
+    def __init__(self, model_id: str = "m1") -> None:
+        self.model_id = model_id
+        self.calls = 0
+
+    def describe(self, points: np.ndarray) -> KeyframeDescription:
+        self.calls += 1
+        kp = points[:10]
+        return KeyframeDescription(
+            kp,
+            np.tile(kp, (1, 2)),
+            np.tile(np.eye(3), (10, 1, 1)),
+            np.tile([0.0, 0.0, 1.0], (10, 1)).astype(np.float32),
+        )
+
+
+@pytest.fixture(scope="module")
+def work(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp("describe")
+    (out,) = simulate(
+        SimulateOptions(
+            trajectory="procedural",
+            procedural_length_m=300,
+            sessions=1,
+            max_keyframes=3,
+            sensor="vlp16",
+            workers=1,
+        ),
+        root / "sim",
+    )
+    ingest_log(out.log, root / "work")
+    return root / "work"
+
+
+def test_rows_round_trip_and_reuse(work: Path) -> None:
+    d = CountingDescriber()
+    assert describe_session(work, "session_0", d) == (3, 0)
+    assert d.calls == 3
+    rows = read_descriptions(descriptors_path(work, "session_0", "counting"))
+    assert [k for k, _ in rows] == [0, 1, 2]
+    first = rows[0][1]
+    assert first.keypoints.shape == (10, 3)
+    np.testing.assert_array_equal(first.descriptors, np.tile(first.keypoints, (1, 2)))
+    assert describe_session(work, "session_0", d) == (0, 3)  # same model: nothing recomputed
+    assert d.calls == 3
+    other = CountingDescriber("m2")
+    assert describe_session(work, "session_0", other) == (3, 0)  # another model: recomputed
+
+
+def test_fpfh_describer_on_grid_keypoints(work: Path) -> None:
+    assert describe_session(work, "session_0", FpfhDescriber()) == (3, 0)
+    rows = read_descriptions(descriptors_path(work, "session_0", "fpfh"))
+    found = rows[0][1]
+    assert found.descriptors.shape == (len(found.keypoints), FPFH_DIM)
+    assert len(found.keypoints) > 20
+    assert np.isfinite(found.descriptors).all()
+    assert np.allclose(np.linalg.norm(found.normals, axis=1), 1.0, atol=1e-4)
+
+
+def test_missing_session_is_a_stage_error(work: Path) -> None:
+    with pytest.raises(StageError, match="run `gmld ingest` first"):
+        describe_session(work, "nope", CountingDescriber())

@@ -1,0 +1,57 @@
+"""Make the simulated training and validation data: simulate, then ingest, per (world, seed).
+
+Usage: .venv/bin/python tools/make_training_data.py --out data/train [--split train|val]
+Each entry lands in OUT/<world>-<seed>/{sim,work}: the logs with their ground truth, and the
+ingested tables that `gmld train` reads. Validation uses worlds and seeds not trained on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+from gmld_logs.ingest.session import ingest_log
+from gmld_logs.sim.simulate import SimulateOptions, simulate
+
+SPLITS = {
+    "train": [("urban", 1), ("urban", 2), ("suburban", 3), ("forest", 4), ("urban", 5)],
+    "val": [("urban", 101), ("suburban", 102)],
+    "tiny": [("urban", 201)],
+}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True)
+    parser.add_argument("--split", choices=sorted(SPLITS), default="train")
+    parser.add_argument("--length", type=float, default=1000.0, help="procedural drive (m)")
+    parser.add_argument("--sessions", type=int, default=2)
+    parser.add_argument("--max-keyframes", type=int, default=None)
+    parser.add_argument("--workers", type=int, default=2)
+    args = parser.parse_args()
+    for world, seed in SPLITS[args.split]:
+        root = args.out / f"{world}-{seed}"
+        if (root / "work" / "sessions").is_dir():
+            print(f"{root}: done already")
+            continue
+        t0 = time.perf_counter()
+        options = SimulateOptions(
+            world=world,
+            seed=seed,
+            trajectory="procedural",  # type: ignore[arg-type]
+            procedural_length_m=args.length,
+            sessions=args.sessions,
+            voxel_m=0.3,
+            max_keyframes=args.max_keyframes,
+            workers=args.workers,
+        )
+        outputs = simulate(options, root / "sim")
+        for out in outputs:
+            ingest_log(out.log, root / "work")
+        n = sum(o.clouds for o in outputs)
+        print(f"{root}: {n} keyframes in {time.perf_counter() - t0:.0f} s", flush=True)
+
+
+if __name__ == "__main__":
+    main()
