@@ -69,8 +69,10 @@ class FpfhDescriber:
         cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(self.normal_radius, 30))
         cloud.orient_normals_towards_camera_location(np.zeros(3))
         fpfh = o3d.pipelines.registration.compute_fpfh_feature(
-            cloud, o3d.geometry.KDTreeSearchParamHybrid(self.feature_radius, 100)
-        )
-        feats = np.asarray(fpfh.data).T[: len(keypoints)].astype(np.float32)
+            cloud,
+            o3d.geometry.KDTreeSearchParamHybrid(self.feature_radius, 100),
+            list(range(len(keypoints))),
+        )  # the keypoints only
+        feats = np.asarray(fpfh.data).T.astype(np.float32)
         cov, normals = _covariances(dense, keypoints)
         return KeyframeDescription(keypoints.astype(np.float32), feats, cov, normals)
