@@ -30,8 +30,12 @@ class Pyramid:
 
     def to(self, device: torch.device | str) -> Pyramid:
         """The same pyramid on ``device``."""
-        return Pyramid(*[[t.to(device) for t in group] for group in
-                         (self.points, self.neighbors, self.subsampling, self.upsampling)])
+        return Pyramid(
+            *[
+                [t.to(device) for t in group]
+                for group in (self.points, self.neighbors, self.subsampling, self.upsampling)
+            ]
+        )
 
 
 @dataclass

@@ -1,0 +1,340 @@
+"""KPConv (rigid kernel points) and the KPConv-FPN backbone (paper III-B).
+
+Design after KPConv (Thomas et al. 2019) and GeoTransformer's ``modules/kpconv``: a kernel point
+convolution with linear correlation ``max(0, 1 - |y - x_k| / sigma)``, bottleneck residual blocks,
+strided blocks on the subsampling lists (shortcut max-pooled), and a feature-pyramid decoder with
+nearest upsampling that stops at the first downsampled stage. Works on any device/dtype: all
+tensors follow the inputs.
+
+Shape:
+    KPConv.forward: query_points (Q, 3), support_points (S, 3), support_feats (S, C_in),
+    neighbor_idx (Q, K) int64 in [0, S] (S = padding) -> (Q, C_out).
+    KPConvFPN.forward: feats (N_0, input_dim), pyramid with num_stages stages ->
+    BackboneOutput(dense_points (N_1, 3), dense_feats (N_1, output_dim),
+    sparse_points (N_L, 3), sparse_feats (N_L, init_dim * 2**num_stages)).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import cast
+
+import torch
+from torch import nn
+
+from gmld_logs.model.interfaces import BackboneOutput, Pyramid
+
+KERNEL_RATIO = 0.66  # kernel points (other than the centre) lie at this fraction of the radius
+
+
+def kernel_points(kernel_size: int, radius: float) -> torch.Tensor:
+    """A fixed, deterministic, well-spread kernel ``(kernel_size, 3)``: the centre plus
+    ``kernel_size - 1`` points of a Fibonacci sphere of radius ``KERNEL_RATIO * radius``."""
+    if kernel_size < 1:
+        raise ValueError(f"kernel_size must be >= 1, got {kernel_size}")
+    n = kernel_size - 1
+    pts = [torch.zeros(1, 3, dtype=torch.float64)]
+    if n > 0:
+        i = torch.arange(n, dtype=torch.float64) + 0.5
+        z = 1.0 - 2.0 * i / n
+        r = torch.sqrt(torch.clamp(1.0 - z * z, min=0.0))
+        phi = i * math.pi * (3.0 - math.sqrt(5.0))  # golden angle
+        pts.append(torch.stack([r * torch.cos(phi), r * torch.sin(phi), z], dim=1))
+    return (torch.cat(pts) * (KERNEL_RATIO * radius)).to(torch.float32)
+
+
+def _gather(feats: torch.Tensor, idx: torch.Tensor, pad: float = 0.0) -> torch.Tensor:
+    """``feats (S, C)`` rows at ``idx (Q, K)`` -> ``(Q, K, C)``, index S giving the row ``pad``."""
+    padded = torch.cat([feats, feats.new_full((1, feats.shape[1]), pad)])
+    return padded.index_select(0, idx.reshape(-1)).view(*idx.shape, feats.shape[1])
+
+
+def _check_idx(name: str, idx: torch.Tensor, rows: int) -> None:
+    if idx.ndim != 2 or idx.shape[0] != rows or idx.dtype != torch.int64:
+        raise ValueError(f"{name} must be ({rows}, K) int64, got {tuple(idx.shape)} {idx.dtype}")
+
+
+class KPConv(nn.Module):
+    """Rigid kernel point convolution, normalised by the number of valid neighbours."""
+
+    kernel: torch.Tensor
+    chunk_elements = 1 << 20  # correlation entries (queries x K x P) per chunk
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        kernel_size: int = 15,
+        *,
+        radius: float,
+        sigma: float,
+        bias: bool = False,
+    ) -> None:
+        super().__init__()
+        self.in_channels, self.out_channels = in_channels, out_channels
+        self.kernel_size, self.radius, self.sigma = kernel_size, radius, sigma
+        self.register_buffer("kernel", kernel_points(kernel_size, radius))
+        self.weights = nn.Parameter(torch.empty(kernel_size, in_channels, out_channels))
+        nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
+        self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
+
+    def forward(
+        self,
+        query_points: torch.Tensor,
+        support_points: torch.Tensor,
+        support_feats: torch.Tensor,
+        neighbor_idx: torch.Tensor,
+    ) -> torch.Tensor:
+        """``(Q, C_out)`` features at the query points (see the module's Shape section)."""
+        if query_points.ndim != 2 or query_points.shape[1] != 3:
+            raise ValueError(f"query_points must be (Q, 3), got {tuple(query_points.shape)}")
+        if support_points.ndim != 2 or support_points.shape[1] != 3:
+            raise ValueError(f"support_points must be (S, 3), got {tuple(support_points.shape)}")
+        n_support = support_points.shape[0]
+        if support_feats.shape != (n_support, self.in_channels):
+            raise ValueError(
+                f"support_feats must be ({n_support}, {self.in_channels}), "
+                f"got {tuple(support_feats.shape)}"
+            )
+        _check_idx("neighbor_idx", neighbor_idx, query_points.shape[0])
+        n_query, k = neighbor_idx.shape
+        dtype = support_feats.dtype
+        # Shadow point far away (zero correlation with every kernel point) and zero feature row.
+        far = 1e6 * max(self.radius, 1.0)
+        s_pad = torch.cat(
+            [support_points.to(dtype), support_points.new_full((1, 3), far).to(dtype)]
+        )
+        f_pad = torch.cat([support_feats, support_feats.new_zeros(1, self.in_channels)])
+        q_pts = query_points.to(dtype)
+        kern = self.kernel.to(dtype)
+        # |y - x_k|^2 = [y, |y|^2, 1] @ [-2 x_k; 1; |x_k|^2]: one small matmul per chunk.
+        kmat = torch.cat([-2.0 * kern.T, kern.new_ones(1, len(kern)), (kern * kern).sum(1)[None]])
+        weights = self.weights.reshape(-1, self.out_channels)
+        # Chunks of queries keep the (chunk, K, P) intermediates cache-sized: much faster on CPU
+        # than one large allocation per layer.
+        chunk = max(1, self.chunk_elements // max(k * self.kernel_size, 1))
+        outs = []
+        for start in range(0, n_query, chunk):
+            idx = neighbor_idx[start : start + chunk]
+            n, flat = len(idx), idx.reshape(-1)
+            with torch.no_grad():  # the kernel is fixed and positions carry no gradient
+                rel = s_pad.index_select(0, flat).view(n, k, 3) - q_pts[start : start + chunk, None]
+                lifted = torch.cat(
+                    [rel, (rel * rel).sum(-1, keepdim=True), rel.new_ones(n, k, 1)], -1
+                )
+                corr = (lifted.view(-1, 5) @ kmat).clamp_(min=0.0).sqrt_()
+                corr = corr.mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0).view(n, k, -1)
+            gathered = f_pad.index_select(0, flat).view(n, k, self.in_channels)
+            outs.append(torch.bmm(corr.transpose(1, 2), gathered).reshape(n, -1) @ weights)
+        if not outs:
+            return support_feats.new_zeros(0, self.out_channels)
+        out = outs[0] if len(outs) == 1 else torch.cat(outs)
+        valid = (neighbor_idx < n_support).sum(dim=1, keepdim=True).clamp(min=1)
+        out = out / valid.to(dtype)
+        return out if self.bias is None else out + self.bias
+
+
+class GroupNorm(nn.Module):
+    """Group normalisation of ``(N, C)`` point features, the whole cloud as one sample (as
+    ``nn.GroupNorm`` on ``(1, C, N)``, computed in the contiguous ``(N, C)`` layout)."""
+
+    def __init__(self, groups: int, channels: int, eps: float = 1e-5) -> None:
+        super().__init__()
+        self.groups, self.eps = math.gcd(groups, channels), eps
+        self.weight = nn.Parameter(torch.ones(channels))
+        self.bias = nn.Parameter(torch.zeros(channels))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(N, C) -> (N, C)``."""
+        n, c = x.shape
+        xg = x.view(n, self.groups, c // self.groups)
+        var, mean = torch.var_mean(xg, dim=(0, 2), unbiased=False, keepdim=True)
+        y = ((xg - mean) * torch.rsqrt(var + self.eps)).view(n, c)
+        return torch.addcmul(self.bias, y, self.weight)
+
+
+class UnaryBlock(nn.Module):
+    """Linear + GroupNorm + LeakyReLU(0.1) (``activation=False`` drops the activation)."""
+
+    def __init__(self, in_dim: int, out_dim: int, group_norm: int, *, activation: bool = True):
+        super().__init__()
+        self.linear = nn.Linear(in_dim, out_dim, bias=False)
+        self.norm = GroupNorm(group_norm, out_dim)
+        self.act: nn.Module = nn.LeakyReLU(0.1) if activation else nn.Identity()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """``(N, in_dim) -> (N, out_dim)``."""
+        return self.act(self.norm(self.linear(x)))
+
+
+class ConvBlock(nn.Module):
+    """KPConv + GroupNorm + LeakyReLU(0.1)."""
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        kernel_size: int,
+        radius: float,
+        sigma: float,
+        group_norm: int,
+    ) -> None:
+        super().__init__()
+        self.conv = KPConv(in_dim, out_dim, kernel_size, radius=radius, sigma=sigma)
+        self.norm = GroupNorm(group_norm, out_dim)
+        self.act = nn.LeakyReLU(0.1)
+
+    def forward(
+        self,
+        q_points: torch.Tensor,
+        s_points: torch.Tensor,
+        s_feats: torch.Tensor,
+        idx: torch.Tensor,
+    ) -> torch.Tensor:
+        """``(Q, out_dim)`` features at ``q_points``."""
+        return self.act(self.norm(self.conv(q_points, s_points, s_feats, idx)))
+
+
+def max_pool(feats: torch.Tensor, idx: torch.Tensor, chunk_elements: int = 1 << 20) -> torch.Tensor:
+    """Max of ``feats (S, C)`` over the valid neighbours ``idx (Q, K)`` (0 where none)."""
+    padded = torch.cat([feats, feats.new_full((1, feats.shape[1]), -math.inf)])
+    q, k = idx.shape
+    chunk = max(1, chunk_elements // max(k * feats.shape[1], 1))
+    outs = [
+        padded.index_select(0, idx[a : a + chunk].reshape(-1))
+        .view(-1, k, feats.shape[1])
+        .amax(dim=1)
+        for a in range(0, q, chunk)
+    ]
+    if not outs or k == 0:
+        return feats.new_zeros(q, feats.shape[1])
+    pooled = outs[0] if len(outs) == 1 else torch.cat(outs)
+    return torch.where(torch.isfinite(pooled), pooled, torch.zeros_like(pooled))
+
+
+class ResidualBlock(nn.Module):
+    """Bottleneck KPConv ResNet block (unary -> KPConv at ``out_dim // 4`` -> unary, plus a
+    shortcut); ``strided`` blocks go from one stage to the next, max-pooling the shortcut."""
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        kernel_size: int,
+        radius: float,
+        sigma: float,
+        group_norm: int,
+        *,
+        strided: bool = False,
+    ) -> None:
+        super().__init__()
+        mid = max(out_dim // 4, 1)
+        self.strided = strided
+        self.unary1: nn.Module = (
+            UnaryBlock(in_dim, mid, group_norm) if in_dim != mid else nn.Identity()
+        )
+        self.conv = KPConv(mid, mid, kernel_size, radius=radius, sigma=sigma)
+        self.norm = GroupNorm(group_norm, mid)
+        self.act = nn.LeakyReLU(0.1)
+        self.unary2 = UnaryBlock(mid, out_dim, group_norm, activation=False)
+        self.shortcut: nn.Module = (
+            UnaryBlock(in_dim, out_dim, group_norm, activation=False)
+            if in_dim != out_dim
+            else nn.Identity()
+        )
+
+    def forward(
+        self,
+        q_points: torch.Tensor,
+        s_points: torch.Tensor,
+        s_feats: torch.Tensor,
+        idx: torch.Tensor,
+    ) -> torch.Tensor:
+        """``(Q, out_dim)`` features at ``q_points`` (Q = S unless strided)."""
+        x = self.unary1(s_feats)
+        x = self.act(self.norm(self.conv(q_points, s_points, x, idx)))
+        x = self.unary2(x)
+        short = max_pool(s_feats, idx) if self.strided else s_feats
+        return self.act(x + self.shortcut(short))
+
+
+class KPConvFPN(nn.Module):
+    """KPConv-FPN backbone: encoder over all stages, decoder up to stage 1 (the first
+    downsampled layer). Stage ``l`` has ``init_dim * 2**(l+1)`` channels, radius
+    ``init_radius * 2**l`` and sigma ``init_sigma * 2**l``."""
+
+    def __init__(
+        self,
+        input_dim: int = 1,
+        init_dim: int = 64,
+        output_dim: int = 256,
+        kernel_size: int = 15,
+        *,
+        init_radius: float,
+        init_sigma: float,
+        group_norm: int = 8,
+        num_stages: int = 4,
+    ) -> None:
+        super().__init__()
+        if num_stages < 2:
+            raise ValueError(f"KPConvFPN needs num_stages >= 2, got {num_stages}")
+        self.input_dim, self.output_dim, self.num_stages = input_dim, output_dim, num_stages
+        dims = [init_dim * 2 ** (level + 1) for level in range(num_stages)]
+        self.stage_dims = dims
+        gn, k = group_norm, kernel_size
+        self.encoder = nn.ModuleList()
+        for level in range(num_stages):
+            r, s = init_radius * 2**level, init_sigma * 2**level
+            if level == 0:
+                blocks: list[nn.Module] = [
+                    ConvBlock(input_dim, init_dim, k, r, s, gn),
+                    ResidualBlock(init_dim, dims[0], k, r, s, gn),
+                ]
+            else:
+                prev = dims[level - 1]
+                blocks = [
+                    ResidualBlock(prev, prev, k, r / 2, s / 2, gn, strided=True),
+                    ResidualBlock(prev, dims[level], k, r, s, gn),
+                    ResidualBlock(dims[level], dims[level], k, r, s, gn),
+                ]
+            self.encoder.append(nn.ModuleList(blocks))
+        # decoder[i] merges stage (num_stages - 1 - i) into stage (num_stages - 2 - i), down to 1.
+        self.decoder = nn.ModuleList()
+        for level in range(num_stages - 2, 0, -1):
+            in_dim = dims[level + 1] + dims[level]  # upsampled features + skip connection
+            if level == 1:
+                self.decoder.append(nn.Linear(in_dim, output_dim))
+            else:
+                self.decoder.append(UnaryBlock(in_dim, dims[level], gn))
+        self.head: nn.Module = nn.Linear(dims[1], output_dim) if num_stages == 2 else nn.Identity()
+
+    def forward(self, feats: torch.Tensor, pyramid: Pyramid) -> BackboneOutput:
+        """Dense (stage 1) and sparse (last stage) points and features of one cloud."""
+        L = self.num_stages
+        if len(pyramid.points) != L or len(pyramid.neighbors) != L:
+            raise ValueError(f"pyramid must have {L} stages, got {len(pyramid.points)}")
+        if len(pyramid.subsampling) != L - 1 or len(pyramid.upsampling) < L - 1:
+            raise ValueError(f"pyramid needs {L - 1} subsampling and upsampling lists")
+        n0 = pyramid.points[0].shape[0]
+        if feats.ndim != 2 or feats.shape != (n0, self.input_dim):
+            raise ValueError(f"feats must be ({n0}, {self.input_dim}), got {tuple(feats.shape)}")
+        pts = [p.to(feats.dtype) for p in pyramid.points]
+        skips: list[torch.Tensor] = []
+        x = feats
+        for level, blocks in enumerate(self.encoder):
+            p, nb = pts[level], pyramid.neighbors[level]
+            for j, block in enumerate(cast(nn.ModuleList, blocks)):
+                if level > 0 and j == 0:
+                    x = block(p, pts[level - 1], x, pyramid.subsampling[level - 1])
+                else:
+                    x = block(p, p, x, nb)
+            skips.append(x)
+        sparse = x
+        for i, block in enumerate(self.decoder):
+            level = L - 2 - i
+            up = _gather(x, pyramid.upsampling[level][:, :1]).squeeze(1)  # nearest upsampling
+            x = block(torch.cat([up, skips[level]], dim=1))
+        dense = self.head(x) if L == 2 else x
+        return BackboneOutput(
+            dense_points=pts[1], dense_feats=dense, sparse_points=pts[-1], sparse_feats=sparse
+        )
