@@ -15,7 +15,7 @@ try:  # recent typer (0.29 here) raises the exceptions of its own vendored copy 
 except ImportError:  # pragma: no cover - older typer on click itself
     from click.exceptions import ClickException  # type: ignore[assignment]
 
-from gmld_logs.cli import ingest_cmd, inspect_cmd, simulate_cmd
+from gmld_logs.cli import ingest_cmd, inspect_cmd, model_cmd, simulate_cmd
 from gmld_logs.errors import GmldError
 
 app = typer.Typer(
@@ -28,6 +28,8 @@ app = typer.Typer(
 app.command("inspect")(inspect_cmd.inspect)
 app.command("ingest")(ingest_cmd.ingest)
 app.command("simulate")(simulate_cmd.simulate)
+app.command("train")(model_cmd.train)
+app.command("describe")(model_cmd.describe)
 
 INTERNAL_ERROR = 70
 

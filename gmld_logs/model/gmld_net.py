@@ -70,7 +70,8 @@ class GmldNet(nn.Module):
         kp = self.keypoints(out, generator=generator)
         cov, normals = keypoint_geometry(kp.points, out.dense_points, k=self.cfg.covariance_k)
         desc = self.transformer(kp.points, kp.feats, cov, normals)
-        return Descriptors(kp.points, functional.normalize(desc, dim=1), cov, normals, out.dense_points)
+        desc = functional.normalize(desc, dim=1)
+        return Descriptors(kp.points, desc, cov, normals, out.dense_points)
 
 
 def model_id(model: GmldNet) -> str:

@@ -2,7 +2,8 @@
 
 Exact resume: everything random is a function of ``(seed, step)`` (pair order, crops,
 augmentation, random dilation), so a run restarted from ``checkpoint.pt`` (model, optimiser,
-scheduler, step) continues as if never stopped. Metrics go to ``OUT/metrics/part-*.parquet``
+scheduler, step, torch RNG) continues as if never stopped: bitwise with one CPU thread (with
+several, some CPU kernels sum in a varying order, so even two fresh runs differ in the last bits). Metrics go to ``OUT/metrics/part-*.parquet``
 (long format: step, split, metric, value) after each checkpoint.
 """
 
@@ -151,6 +152,7 @@ class Trainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.scheduler.load_state_dict(state["scheduler"])
         self.step = int(state["step"])
+        torch.set_rng_state(state["torch_rng"])
         for part in (self.out / "metrics").glob("part-*.parquet"):
             if int(part.stem.split("-")[1]) > self.step:
                 part.unlink()  # logged after the checkpoint we resume from: will be redone
@@ -162,6 +164,7 @@ class Trainer:
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "step": self.step,
+            "torch_rng": torch.get_rng_state(),
             "model_config": json.loads(self.cfg.model.model_dump_json()),
         }
         with atomic_path(self.checkpoint_path) as tmp:
@@ -190,16 +193,23 @@ class Trainer:
         out_a = self.model(self.model.prepare(a.numpy()).to(self.device), generator=gen)
         out_b = self.model(self.model.prepare(b.numpy()).to(self.device), generator=gen)
         terms = self.loss(out_a, out_b, T_b_a.to(self.device))
-        total = terms["total"]
-        if self.step < self.cfg.transform_warmup_steps:  # SVD on untrained matches: noise
-            total = total - self.cfg.loss_transform * terms["transformation"]
+        parts = [self.cfg.loss_circle * terms["circle"], self.cfg.loss_chamfer * terms["chamfer"]]
+        if self.step >= self.cfg.transform_warmup_steps:  # before: SVD of untrained matches
+            parts.append(self.cfg.loss_transform * terms["transformation"])
+        total = torch.stack(parts).sum()
         self.optimizer.zero_grad()
-        total.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
-        self.optimizer.step()
+        skipped = not bool(torch.isfinite(total))
+        if not skipped:
+            total.backward()
+            grads = [p.grad for p in self.model.parameters() if p.grad is not None]
+            skipped = not all(bool(torch.isfinite(g).all()) for g in grads)
+        if not skipped:  # a non-finite loss or gradient skips the update; counted in metrics
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
+            self.optimizer.step()
         self.scheduler.step()
         self.step += 1
         values = {k: float(v.detach()) for k, v in terms.items()}
+        values["skipped_nonfinite"] = float(skipped)
         values["total"] = float(total.detach())
         values["lr"] = float(self.scheduler.get_last_lr()[0])
         values["seconds"] = time.perf_counter() - t0

@@ -1,0 +1,108 @@
+"""``gmld train`` and ``gmld describe``: the learned descriptors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import (
+    BarColumn,
+    MofNCompleteColumn,
+    Progress,
+    TaskID,
+    TextColumn,
+    TimeRemainingColumn,
+)
+
+
+def train(
+    config: Annotated[Path, typer.Option(help="Training configuration.")] = Path(
+        "pipelines/train.yaml"
+    ),
+    out: Annotated[Path | None, typer.Option(help="Run directory (default: the config's).")] = None,
+    steps: Annotated[
+        int | None, typer.Option(help="Train this many more steps, then stop.")
+    ] = None,
+    device: Annotated[str | None, typer.Option(help="cpu or cuda.")] = None,
+) -> int:
+    """Train the descriptor model; resumes exactly from the run's checkpoint when it has one.
+
+    Example: gmld train --config pipelines/train.yaml --steps 500
+    """
+    import torch
+
+    from gmld_logs.config import load_stage_config
+    from gmld_logs.model.config import TrainConfig
+    from gmld_logs.model.train import Trainer
+
+    cfg = load_stage_config(config, "train", TrainConfig, {"out": out, "device": device})
+    if cfg.threads is None:
+        torch.set_num_threads(max(1, torch.get_num_threads()))
+    trainer = Trainer(cfg)
+    console = Console(highlight=False)
+    console.print(f"training in {cfg.out} from step {trainer.step}")
+    with Progress(
+        TextColumn("train"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        TextColumn("{task.fields[loss]}"),
+        console=console,
+    ) as bar:
+        task = bar.add_task("train", total=cfg.steps, completed=trainer.step, loss="")
+
+        def report(step: int, end: int, values: dict[str, float]) -> None:
+            bar.update(task, completed=step, loss=f"loss {values['total']:.3f}")
+
+        trainer.run(steps, report)
+    return 0
+
+
+def describe(
+    work: Annotated[Path, typer.Argument(help="Work directory written by gmld ingest.")],
+    method: Annotated[str, typer.Option(help="gmld (learned) or fpfh (classical).")] = "gmld",
+    model: Annotated[Path | None, typer.Option(help="Weights file (default: shipped).")] = None,
+    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+) -> int:
+    """Keypoints and local descriptors for every keyframe -> WORK/descriptors/.
+
+    Keyframes already described by the same model are kept. Example: gmld describe work
+    """
+    from gmld_logs.errors import ConfigError, StageError
+    from gmld_logs.model.describer import GmldDescriber
+    from gmld_logs.stages.describe import Describer, describe_session
+    from gmld_logs.stages.fpfh import FpfhDescriber
+
+    sessions = sorted(p.stem for p in (work / "keyframes").glob("*.parquet"))
+    if not sessions:
+        raise StageError(f"{work}: no keyframes tables; run `gmld ingest LOG... -o {work}` first")
+    describer: Describer
+    if method == "gmld":
+        describer = GmldDescriber(model, device)
+    elif method == "fpfh":
+        describer = FpfhDescriber(GmldDescriber(model, device))
+    else:
+        raise ConfigError(f"--method {method}: choose gmld or fpfh")
+    console = Console(highlight=False)
+    with Progress(
+        TextColumn("{task.description}"),
+        BarColumn(),
+        MofNCompleteColumn(),
+        TimeRemainingColumn(),
+        console=console,
+        transient=True,
+    ) as bar:
+        for session in sessions:
+            task = bar.add_task(f"describe {session}", total=None)
+
+            def report(done: int, total: int, task: TaskID = task) -> None:
+                bar.update(task, completed=done, total=total)
+
+            new, kept = describe_session(work, session, describer, progress=report)
+            console.print(
+                f"{session}: {new} keyframes described, {kept} kept ({method}, "
+                f"model {describer.model_id})"
+            )
+    return 0

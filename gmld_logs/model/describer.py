@@ -1,0 +1,75 @@
+"""The learned model as a describer for the describe stage, loading weights from a local file.
+
+The default weights ship inside the package (``gmld_logs/weights/gmld-cpu.pt``); nothing is ever
+downloaded. A weights file holds ``model`` (state dict), ``model_config`` and ``card`` (what it
+was trained on and its validation figures).
+"""
+
+from __future__ import annotations
+
+from importlib.resources import files
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from numpy.typing import NDArray
+
+from gmld_logs.errors import ConfigError
+from gmld_logs.model.config import ModelConfig
+from gmld_logs.model.gmld_net import GmldNet, model_id
+from gmld_logs.stages.describe import KeyframeDescription
+
+DEFAULT_WEIGHTS = "gmld-cpu.pt"
+
+
+def default_weights() -> Path:
+    """The weights shipped with the package."""
+    return Path(str(files("gmld_logs.weights") / DEFAULT_WEIGHTS))
+
+
+def load_weights(path: Path, device: str = "cpu") -> tuple[GmldNet, dict[str, Any]]:
+    """Model (strict load, eval mode) and the file's card."""
+    if not path.is_file():
+        raise ConfigError(
+            f"{path}: no such weights file; train one with `gmld train` or pass "
+            "--model to a weights file"
+        )
+    try:
+        state = torch.load(path, map_location=device, weights_only=False)
+        model = GmldNet(ModelConfig(**state["model_config"]))
+        model.load_state_dict(state["model"], strict=True)
+    except (KeyError, RuntimeError, ValueError, OSError) as err:
+        raise ConfigError(
+            f"{path}: not a gmld weights file ({type(err).__name__}: "
+            f"{' '.join(str(err).split())[:200]})"
+        ) from err
+    return model.to(device).eval(), dict(state.get("card", {}))
+
+
+def export_weights(checkpoint: Path, out: Path, card: dict[str, Any]) -> None:
+    """A training checkpoint -> a small weights file (no optimiser state), with its card."""
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    torch.save({"model": state["model"], "model_config": state["model_config"], "card": card}, out)
+
+
+class GmldDescriber:
+    """Keypoints and 256-d descriptors from the learned model."""
+
+    method = "gmld"
+
+    def __init__(self, weights: Path | None = None, device: str = "cpu") -> None:
+        self.model, self.card = load_weights(weights or default_weights(), device)
+        self.device = torch.device(device)
+        self.model_id = model_id(self.model)
+
+    @torch.no_grad()
+    def describe(self, points: NDArray[np.float32]) -> KeyframeDescription:
+        """Run the model on one keyframe's points (sensor frame)."""
+        out = self.model(self.model.prepare(points).to(self.device))
+        return KeyframeDescription(
+            out.keypoints.cpu().numpy().astype(np.float32),
+            out.descriptors.cpu().numpy().astype(np.float32),
+            out.covariances.cpu().numpy().astype(np.float32),
+            out.normals.cpu().numpy().astype(np.float32),
+        )

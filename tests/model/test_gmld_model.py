@@ -1,0 +1,150 @@
+"""The whole descriptor model: shapes, gradients, rigid motion, over-fitting, exact resume."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from gmld_logs.ingest.session import ingest_log
+from gmld_logs.model.config import ModelConfig, TrainConfig
+from gmld_logs.model.gmld_net import GmldNet
+from gmld_logs.model.train import Trainer
+from gmld_logs.sim.simulate import SimulateOptions, simulate
+
+TINY = ModelConfig(
+    init_dim=8,
+    dense_dim=16,
+    descriptor_dim=32,
+    heads=2,
+    layers=1,
+    neighbor_limits=[16, 16, 16, 16],
+    keypoint_k=16,
+)
+
+
+@pytest.fixture(scope="module")
+def data_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One simulated session of 12 keyframes 1 m apart, ingested, with ground truth."""
+    root = tmp_path_factory.mktemp("train") / "tiny-1"
+    options = SimulateOptions(
+        trajectory="procedural",
+        procedural_length_m=300,
+        sessions=1,
+        max_keyframes=12,
+        keyframe_spacing_m=1.0,
+        sensor="vlp16",
+        voxel_m=0.3,
+        workers=1,
+    )
+    (out,) = simulate(options, root / "sim")
+    ingest_log(out.log, root / "work")
+    return root
+
+
+@pytest.fixture(scope="module")
+def cloud(data_root: Path) -> np.ndarray:
+    import polars as pl
+
+    kf = pl.read_parquet(data_root / "work" / "keyframes" / "session_0.parquet")
+    return np.asarray(kf["points"][0].to_list(), np.float32)
+
+
+def test_shapes_and_gradients(cloud: np.ndarray) -> None:
+    torch.manual_seed(0)
+    model = GmldNet(TINY).train()
+    out = model(model.prepare(cloud), generator=torch.Generator().manual_seed(0))
+    n = out.keypoints.shape[0]
+    assert n > 10
+    assert out.descriptors.shape == (n, 32)
+    assert torch.allclose(out.descriptors.norm(dim=1), torch.ones(n), atol=1e-5)
+    assert out.covariances.shape == (n, 3, 3)
+    assert out.normals.shape == (n, 3)
+    (out.descriptors.sum() + out.keypoints.sum()).backward()
+    missing = [
+        name
+        for name, p in model.named_parameters()
+        if p.requires_grad and (p.grad is None or not torch.any(p.grad != 0))
+    ]
+    assert not missing, f"no gradient reaches {missing[:5]}"
+
+
+def test_translated_cloud_gives_translated_keypoints(cloud: np.ndarray) -> None:
+    """A shift by whole coarse voxels keeps every voxel grid: keypoints move with the cloud."""
+    model = GmldNet(TINY).eval()
+    shift = np.array([2.4 * 3, -2.4 * 2, 2.4], np.float32)
+    with torch.no_grad():
+        a = model(model.prepare(cloud))
+        b = model(model.prepare(cloud + shift))
+    assert a.keypoints.shape == b.keypoints.shape
+    # floating-point rounding moves a few points across voxel borders; the rest is exact
+    err = np.linalg.norm(b.keypoints.numpy() - shift - a.keypoints.numpy(), axis=1)
+    assert np.quantile(err, 0.95) < 1e-3
+    desc_err = np.linalg.norm(b.descriptors.numpy() - a.descriptors.numpy(), axis=1)
+    assert np.quantile(desc_err, 0.95) < 1e-2  # unit-norm descriptors: float32 geometry
+
+
+def test_rotated_cloud_gives_rotated_keypoints_within_a_voxel(cloud: np.ndarray) -> None:
+    """Under rotation the grids differ, so keypoints move, but by less than the coarse voxel."""
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
+
+    model = GmldNet(TINY).eval()
+    R = Rotation.from_euler("z", 37, degrees=True).as_matrix().astype(np.float32)
+    with torch.no_grad():
+        a = model(model.prepare(cloud)).keypoints.numpy()
+        b = model(model.prepare(cloud @ R.T)).keypoints.numpy()
+    d, _ = cKDTree(a @ R.T).query(b)
+    assert np.median(d) < 1.2  # half the 2.4 m voxel of the last stage
+
+
+def _config(root: Path, out: Path, **kw: object) -> TrainConfig:
+    return TrainConfig(
+        model=TINY,
+        train_data=[root],
+        val_data=[],
+        out=out,
+        steps=4,
+        checkpoint_every=2,
+        pair_max_distance=4.0,
+        pair_min_overlap=0.3,
+        crop_radius=None,
+        max_points=1500,
+        num_correspondences=32,
+        transform_warmup_steps=0,
+        threads=1,
+        **kw,
+    )  # type: ignore[arg-type]
+
+
+def test_exact_resume(data_root: Path, tmp_path: Path) -> None:
+    """Bitwise with one thread: with several, CPU kernels' summation order varies run to run."""
+    straight = Trainer(_config(data_root, tmp_path / "a"))
+    straight.run()
+    first = Trainer(_config(data_root, tmp_path / "b"))
+    first.run(steps=2)
+    resumed = Trainer(_config(data_root, tmp_path / "b"))  # a new process would do the same
+    assert resumed.step == 2
+    resumed.run()
+    for (name, x), (_, y) in zip(
+        straight.model.state_dict().items(), resumed.model.state_dict().items(), strict=True
+    ):
+        assert torch.equal(x, y), name
+    import polars as pl
+
+    metrics = pl.read_parquet(tmp_path / "b" / "metrics" / "*.parquet")
+    assert sorted(set(metrics["step"].to_list())) == [1, 2, 3, 4]
+
+
+def test_loss_falls_when_overfitting_one_pair(data_root: Path, tmp_path: Path) -> None:
+    cfg = _config(data_root, tmp_path / "fit", augment=False, lr=3e-3, steps=30)
+    trainer = Trainer(cfg)
+    from gmld_logs.model.pairs import PairDataset
+    from gmld_logs.model.train import load_pairs
+
+    pairs = load_pairs([data_root], evaluation=False, max_distance=4.0, min_overlap=0.3)
+    one = PairDataset(pairs.clouds, pairs.pairs.head(1), augment=False, max_points=1500)
+    losses = [trainer.train_step(one)["total"] for _ in range(30)]
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])

@@ -1,0 +1,126 @@
+"""Registration from descriptors alone (SVD on the s = 256 best correspondences, no GICP).
+
+Usage: .venv/bin/python tools/eval_registration.py [--model PATH] [--sim data/val] [--balm DIR]
+       [--max-pairs 200] [--methods gmld,fpfh]
+Pairs: all keyframe pairs within 5 m in the ground truth (inter-session, plus intra-session
+revisits at least 30 keyframes apart). Prints recall (RE < 5 deg and TE < 2 m), mean TE and RE
+of the recalled pairs, per data set and method, as a Markdown table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import torch
+
+from gmld_logs.ingest.session import ingest_log
+from gmld_logs.model.describer import GmldDescriber
+from gmld_logs.model.pairs import (
+    BALM_SESSIONS,
+    attach_ground_truth,
+    clouds_of,
+    load_ground_truth,
+    load_keyframes,
+    mine_pairs,
+    transforms_of,
+)
+from gmld_logs.model.registration import register_from_descriptors
+from gmld_logs.model.train import TRUTH, registration_errors
+from gmld_logs.stages.describe import Describer
+from gmld_logs.stages.fpfh import FpfhDescriber
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def data_sets(sim: list[Path], balm: Path | None) -> list[tuple[str, pl.DataFrame]]:
+    """(name, keyframes with T_world_sensor) per data set."""
+    out = []
+    for root in sim:
+        for sub in sorted(p for p in [root, *root.iterdir()] if (p / "work").is_dir()):
+            keyframes = attach_ground_truth(
+                load_keyframes(sub / "work"), load_ground_truth(sub / TRUTH)
+            )
+            out.append((f"sim {sub.name}", keyframes))
+    if balm is not None:
+        work = Path(tempfile.mkdtemp(prefix="gmld-eval-balm-"))
+        ingest_log(balm / "session_a.mcap", work)
+        ingest_log(balm / "session_b", work)
+        keyframes = attach_ground_truth(
+            load_keyframes(work), load_ground_truth(balm / "ground_truth.csv", BALM_SESSIONS)
+        )
+        out.append(("BALM (real)", keyframes))
+    return out
+
+
+def evaluate(
+    keyframes: pl.DataFrame, describer: Describer, max_pairs: int, s: int, seed: int = 0
+) -> dict[str, float]:
+    T = transforms_of(keyframes["T_world_sensor"])
+    pairs = mine_pairs(
+        T, keyframes["session"].to_numpy(), max_distance=5.0, clouds=None, min_index_gap=30
+    )
+    if pairs.height > max_pairs:
+        pairs = pairs.sample(max_pairs, seed=seed)
+    clouds = clouds_of(keyframes["points"])
+    cache: dict[int, object] = {}
+    re, te = [], []
+    t0 = time.perf_counter()
+    for i, j, T_flat in pairs.select("i", "j", "T_j_i").iter_rows():
+        for k in (i, j):
+            if k not in cache:
+                cache[k] = describer.describe(clouds[k])
+        a, b = cache[i], cache[j]
+        T_est, _ = register_from_descriptors(
+            torch.from_numpy(a.keypoints),
+            torch.from_numpy(a.descriptors),  # type: ignore[attr-defined]
+            torch.from_numpy(b.keypoints),
+            torch.from_numpy(b.descriptors),
+            s=s,
+        )  # type: ignore[attr-defined]
+        r, t = registration_errors(T_est.double().numpy(), np.asarray(T_flat).reshape(4, 4))
+        re.append(r)
+        te.append(t)
+    re_a, te_a = np.asarray(re), np.asarray(te)
+    ok = (re_a < 5.0) & (te_a < 2.0)
+    return {
+        "pairs": len(re),
+        "recall": float(ok.mean()) if len(ok) else float("nan"),
+        "te": float(te_a[ok].mean()) if ok.any() else float("nan"),
+        "re": float(re_a[ok].mean()) if ok.any() else float("nan"),
+        "seconds": time.perf_counter() - t0,
+    }
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--sim", type=Path, nargs="*", default=[ROOT / "data" / "val"])
+    parser.add_argument(
+        "--balm", type=Path, default=ROOT.parent / "shared" / "data" / "balm_realworld"
+    )
+    parser.add_argument("--max-pairs", type=int, default=200)
+    parser.add_argument("--methods", default="gmld,fpfh")
+    parser.add_argument("-s", type=int, default=256)
+    args = parser.parse_args()
+    gmld = GmldDescriber(args.model)
+    methods: dict[str, Describer] = {"gmld": gmld, "fpfh": FpfhDescriber(gmld)}
+    balm = args.balm if args.balm.is_dir() else None
+    print("| data | method | pairs | recall | TE (m) | RE (deg) | time (s) |")
+    print("|---|---|---|---|---|---|---|")
+    for name, keyframes in data_sets(args.sim, balm):
+        for method in args.methods.split(","):
+            r = evaluate(keyframes, methods[method], args.max_pairs, args.s)
+            print(
+                f"| {name} | {method} | {r['pairs']} | {r['recall'] * 100:.1f} % | "
+                f"{r['te']:.3f} | {r['re']:.3f} | {r['seconds']:.0f} |",
+                flush=True,
+            )
+
+
+if __name__ == "__main__":
+    main()
