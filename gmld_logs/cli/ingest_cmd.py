@@ -8,16 +8,10 @@ from typing import Annotated
 import typer
 from rich import box
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TaskID,
-    TextColumn,
-    TimeRemainingColumn,
-)
+from rich.progress import TaskID
 from rich.table import Table
 
+from gmld_logs.cli.progress import progress_bar
 from gmld_logs.errors import ConfigError
 
 # IngestOptions fields whose command-line flag is not the field name.
@@ -108,14 +102,7 @@ def ingest(
     if not console.is_terminal:
         console.width = 160  # a pipe or a log file: no need to squeeze the summary
     results = []
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        console=console,
-        transient=True,
-    ) as bar:
+    with progress_bar(console) as bar:
         for path, name in zip(logs, names, strict=True):
             task = bar.add_task(f"ingest {name}", total=None)
 

@@ -7,14 +7,9 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    TaskID,
-    TextColumn,
-    TimeRemainingColumn,
-)
+from rich.progress import TaskID, TextColumn
+
+from gmld_logs.cli.progress import progress_bar
 
 
 def train(
@@ -43,14 +38,7 @@ def train(
     trainer = Trainer(cfg)
     console = Console(highlight=False)
     console.print(f"training in {cfg.out} from step {trainer.step}")
-    with Progress(
-        TextColumn("train"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        TextColumn("{task.fields[loss]}"),
-        console=console,
-    ) as bar:
+    with progress_bar(console, TextColumn("{task.fields[loss]}"), transient=False) as bar:
         task = bar.add_task("train", total=cfg.steps, completed=trainer.step, loss="")
 
         def report(step: int, end: int, values: dict[str, float]) -> None:
@@ -86,14 +74,7 @@ def describe(
     else:
         raise ConfigError(f"--method {method}: choose gmld or fpfh")
     console = Console(highlight=False)
-    with Progress(
-        TextColumn("{task.description}"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        console=console,
-        transient=True,
-    ) as bar:
+    with progress_bar(console) as bar:
         for session in sessions:
             task = bar.add_task(f"describe {session}", total=None)
 

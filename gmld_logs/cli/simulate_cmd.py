@@ -7,8 +7,9 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 from rich.table import Table
+
+from gmld_logs.cli.progress import progress_bar
 
 
 def simulate(
@@ -72,14 +73,7 @@ def simulate(
     except ValidationError as err:
         raise ConfigError(validation_message(err, "options")) from err
     console = Console(highlight=False)
-    with Progress(
-        TextColumn("simulate"),
-        BarColumn(),
-        MofNCompleteColumn(),
-        TimeRemainingColumn(),
-        console=console,
-        transient=True,
-    ) as bar:
+    with progress_bar(console) as bar:
         task = bar.add_task("simulate", total=None)
         outputs = run(
             options, out, progress=lambda done, total: bar.update(task, completed=done, total=total)

@@ -1,0 +1,73 @@
+"""Speed and peak memory of `describe` on 0.3 m-voxelised HDL-64E keyframes (simulated).
+
+Usage: .venv/bin/python tools/bench_describe.py [--model PATH] [--threads 2] [--device cpu]
+Prints per-keyframe time (median of the runs after one warm-up), points, keypoints and the
+process's peak resident memory.
+"""
+
+from __future__ import annotations
+
+import argparse
+import resource
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import torch
+
+from gmld_logs.ingest.session import ingest_log
+from gmld_logs.model.describer import GmldDescriber
+from gmld_logs.sim.simulate import SimulateOptions, simulate
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--keyframes", type=int, default=8)
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    with tempfile.TemporaryDirectory() as tmp:
+        options = SimulateOptions(
+            trajectory="procedural",
+            seed=5,
+            procedural_length_m=400,
+            sessions=1,
+            max_keyframes=args.keyframes + 1,
+            keyframe_spacing_m=10.0,
+            sensor="hdl64",
+            workers=1,
+        )
+        (out,) = simulate(options, Path(tmp) / "sim")
+        ingest_log(out.log, Path(tmp) / "work")
+        kf = pl.read_parquet(Path(tmp) / "work" / "keyframes" / "session_0.parquet")
+    clouds = [np.asarray(p, np.float32) for p in kf["points"].to_list()]
+    describer = GmldDescriber(args.model, args.device)
+    describer.describe(clouds[0])  # warm-up
+    times, keypoints, voxelised = [], [], []
+    for cloud in clouds[1:]:
+        t0 = time.perf_counter()
+        found = describer.describe(cloud)
+        if args.device == "cuda":
+            torch.cuda.synchronize()
+        times.append(time.perf_counter() - t0)
+        keypoints.append(len(found.keypoints))
+        voxelised.append(len(describer.model.prepare(cloud).points[0]))
+    peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    print(
+        "| device | threads | raw points | 0.3 m voxels | keypoints | time per keyframe (s) "
+        "| peak RSS (MB) |"
+    )
+    print("|---|---|---|---|---|---|---|")
+    print(
+        f"| {args.device} | {args.threads} | {np.mean([len(c) for c in clouds]):.0f} | "
+        f"{np.mean(voxelised):.0f} | {np.mean(keypoints):.0f} | {np.median(times):.2f} | "
+        f"{peak_mb:.0f} |"
+    )
+
+
+if __name__ == "__main__":
+    main()
