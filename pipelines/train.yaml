@@ -1,6 +1,6 @@
 # `gmld train --config pipelines/train.yaml`: the default CPU configuration (2 cores, a few hours).
 # Smaller than the paper's model: backbone width 16 (paper-size: 64), neighbour limits 32,
-# clouds cropped to 40 m and at most 12k points during training. Learning rate 1e-3 decayed
+# clouds cropped to 40 m and at most 12k points during training. Learning rate 3e-4 decayed
 # exponentially by 0.95 every 1000 steps (the paper's "5e-5 decayed by 0.05 every 7 steps" is
 # ambiguous; a higher rate suits this short CPU schedule).
 train:
@@ -22,7 +22,7 @@ train:
   out: runs/cpu-default
   seed: 0
   steps: 20000
-  lr: 0.001
+  lr: 0.0003
   lr_decay: 0.95
   lr_decay_every: 1000
   pair_max_distance: 10.0
@@ -33,5 +33,6 @@ train:
   overlap_threshold: 0.3
   num_correspondences: 256
   checkpoint_every: 50
-  val_every: 500
-  val_pairs: 60
+  transform_warmup_steps: 2000
+  val_every: 250
+  val_pairs: 30

@@ -41,7 +41,7 @@ class TrainConfig(BaseModel):
     out: Path = Path("runs/default")
     seed: int = 0
     steps: int = Field(20000, ge=1)
-    lr: float = Field(1e-3, gt=0)
+    lr: float = Field(3e-4, gt=0)
     lr_decay: float = Field(0.95, gt=0, le=1, description="Exponential decay factor ...")
     lr_decay_every: int = Field(1000, ge=1, description="... applied every this many steps.")
     pair_max_distance: float = Field(10.0, gt=0, description="Training pairs: sensors this close.")
