@@ -56,7 +56,7 @@ class TrainConfig(BaseModel):
     loss_transform: float = 1.0
     loss_chamfer: float = 1.0
     transform_warmup_steps: int = Field(
-        500, ge=0, description="Steps before the transformation loss joins the total."
+        2000, ge=0, description="Steps before the transformation loss joins the total."
     )
     checkpoint_every: int = Field(100, ge=1)
     val_every: int = Field(500, ge=1)
