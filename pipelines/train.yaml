@@ -20,6 +20,7 @@ train:
   train_data: [data/train]
   val_data: [data/val]
   out: runs/cpu-default
+  init_from: gmld_logs/weights/gmld-cpu.pt   # continue from the shipped weights
   seed: 0
   steps: 20000
   lr: 0.0003

@@ -39,6 +39,11 @@ class TrainConfig(BaseModel):
     train_data: list[Path] = Field(default_factory=lambda: [Path("data/train")])
     val_data: list[Path] = Field(default_factory=lambda: [Path("data/val")])
     out: Path = Path("runs/default")
+    init_from: Path | None = Field(
+        None,
+        description="Start from these weights (e.g. the shipped ones) when out/ has no "
+        "checkpoint; the optimiser starts fresh.",
+    )
     seed: int = 0
     steps: int = Field(20000, ge=1)
     lr: float = Field(3e-4, gt=0)

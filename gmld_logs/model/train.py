@@ -3,8 +3,9 @@
 Exact resume: everything random is a function of ``(seed, step)`` (pair order, crops,
 augmentation, random dilation), so a run restarted from ``checkpoint.pt`` (model, optimiser,
 scheduler, step, torch RNG) continues as if never stopped: bitwise with one CPU thread (with
-several, some CPU kernels sum in a varying order, so even two fresh runs differ in the last bits). Metrics go to ``OUT/metrics/part-*.parquet``
-(long format: step, split, metric, value) after each checkpoint.
+several, some CPU kernels sum in a varying order, so even two fresh runs differ in the last
+bits). Metrics go to ``OUT/metrics/part-*.parquet`` (long format: step, split, metric, value)
+after each checkpoint.
 """
 
 from __future__ import annotations
@@ -139,6 +140,11 @@ class Trainer:
         self._pending: list[dict[str, Any]] = []
         if self.checkpoint_path.exists():
             self._resume()
+        elif cfg.init_from is not None:
+            state = torch.load(cfg.init_from, map_location=self.device, weights_only=False)
+            if state["model_config"] != json.loads(cfg.model.model_dump_json()):
+                raise StageError(f"{cfg.init_from}: weights of another model configuration")
+            self.model.load_state_dict(state["model"], strict=True)
         (self.out / "config.json").write_text(cfg.model_dump_json(indent=2) + "\n")
 
     def _resume(self) -> None:
