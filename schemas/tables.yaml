@@ -3,7 +3,7 @@
 # Types: string, bool, int32, int64, float32, float64, list<T>, T[n] (fixed-size list).
 # Transforms are row-major 4x4 (16 values), named T_target_source. 6x6 information matrices are
 # row-major (36 values) in the tangent order [tx, ty, tz, rx, ry, rz] (rotation vector; ROS order).
-version: 2
+version: 3
 tables:
   sessions:
     description: One row per ingested log (a mapping session) and what reading it found.
@@ -76,3 +76,67 @@ tables:
       - {name: descriptors, type: list<float32>, doc: "n x D descriptors, row-major; L2-normalised for gmld."}
       - {name: covariances, type: "list<float32[9]>", doc: Covariance of the 20 nearest dense points of each keypoint.}
       - {name: normals, type: "list<float32[3]>", doc: Surface normal per keypoint (toward the sensor).}
+  candidates:
+    description: "Keyframe pairs of two sessions scored by the candidates stage (`gmld merge`, stage 1): every pair the prefilter retrieved, with its exact inter-scan distance."
+    columns:
+      - {name: session_a, type: string, doc: First session (the pair's sessions in sorted order).}
+      - {name: keyframe_a, type: int32, doc: Keyframe of session_a.}
+      - {name: session_b, type: string, doc: Second session.}
+      - {name: keyframe_b, type: int32, doc: Keyframe of session_b.}
+      - {name: method, type: string, doc: Descriptor method (gmld or fpfh).}
+      - {name: model_id, type: string, doc: Model that made the descriptors.}
+      - {name: global_distance, type: float32, doc: Distance of the pooled global descriptors (the prefilter's score; NaN when exhaustive).}
+      - {name: inter_scan_distance, type: float32, doc: Mean of the s smallest local-descriptor distances.}
+      - {name: selected, type: bool, doc: "Below the threshold and the minimum among its keyframe's pairs: a loop-closure candidate."}
+  verification:
+    description: Every candidate's registration and fate (`gmld merge`, stage 2).
+    columns:
+      - {name: session_a, type: string, doc: First session.}
+      - {name: keyframe_a, type: int32, doc: Keyframe of session_a.}
+      - {name: session_b, type: string, doc: Second session.}
+      - {name: keyframe_b, type: int32, doc: Keyframe of session_b.}
+      - {name: inter_scan_distance, type: float32, doc: From the candidates stage.}
+      - {name: correspondences, type: int32, doc: Keypoint correspondences the SVD used.}
+      - {name: T_a_b_svd, type: "float64[16]", doc: Coarse pose of keyframe b in keyframe a's sensor frame (SVD).}
+      - {name: T_a_b, type: "float64[16]", doc: Refined pose after GICP.}
+      - {name: gicp_error, type: float64, doc: GICP error per inlier at the solution.}
+      - {name: inlier_ratio, type: float64, doc: Share of source points with a GICP correspondence.}
+      - {name: information, type: "float64[36]", doc: 6x6 information of T_a_b from the GICP Hessian.}
+      - {name: accepted, type: bool, doc: A verified loop closure.}
+      - {name: reason, type: string, doc: "accepted, or why not: svd, gicp_failed, inlier_ratio, gicp_error, consistency."}
+  loop_closures:
+    description: Verified inter-session loop closures (an output of `gmld merge`).
+    columns:
+      - {name: session_a, type: string, doc: First session.}
+      - {name: keyframe_a, type: int32, doc: Keyframe of session_a.}
+      - {name: stamp_ns_a, type: int64, doc: Cloud stamp of keyframe a.}
+      - {name: session_b, type: string, doc: Second session.}
+      - {name: keyframe_b, type: int32, doc: Keyframe of session_b.}
+      - {name: stamp_ns_b, type: int64, doc: Cloud stamp of keyframe b.}
+      - {name: T_a_b, type: "float64[16]", doc: Pose of keyframe b's sensor in keyframe a's sensor frame.}
+      - {name: information, type: "float64[36]", doc: 6x6 information from the GICP Hessian.}
+      - {name: inter_scan_distance, type: float32, doc: Descriptor score.}
+      - {name: inlier_ratio, type: float64, doc: GICP inlier ratio.}
+      - {name: gicp_error, type: float64, doc: GICP error per inlier.}
+  merged_poses:
+    description: One row per keyframe of every session, in the merged map frame (an output of `gmld merge`).
+    columns:
+      - {name: session, type: string, doc: Session id.}
+      - {name: keyframe, type: int32, doc: Keyframe index in the session.}
+      - {name: stamp_ns, type: int64, doc: The cloud's header stamp.}
+      - {name: x, type: float64, doc: T_map_sensor translation x (m).}
+      - {name: y, type: float64, doc: Translation y (m).}
+      - {name: z, type: float64, doc: Translation z (m).}
+      - {name: qx, type: float64, doc: Rotation quaternion x.}
+      - {name: qy, type: float64, doc: Rotation quaternion y.}
+      - {name: qz, type: float64, doc: Rotation quaternion z.}
+      - {name: qw, type: float64, doc: Rotation quaternion w.}
+      - {name: connected, type: bool, doc: "The session is connected to the reference session (false: left in its own odometry frame)."}
+  metrics:
+    description: "Figures of a run in long format: one value per row (`gmld merge`, `gmld eval`)."
+    columns:
+      - {name: stage, type: string, doc: "Stage or evaluation that measured it (candidates, verify, optimize, eval, ...)."}
+      - {name: metric, type: string, doc: Name of the figure.}
+      - {name: session, type: string, nullable: true, doc: Session it belongs to (null for the whole run).}
+      - {name: value, type: float64, doc: The figure.}
+      - {name: unit, type: string, doc: "Unit (s, m, deg, count, ratio, bytes)."}

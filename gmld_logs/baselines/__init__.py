@@ -1,0 +1,1 @@
+"""Baseline methods run on the same data and protocol as GMLD."""

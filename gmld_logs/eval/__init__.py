@@ -1,0 +1,1 @@
+"""Evaluation with the paper protocols: place recognition, registration, trajectory error."""

@@ -1,0 +1,572 @@
+"""The verify stage of ``gmld merge``: register every loop-closure candidate and decide its fate.
+
+Per selected candidate (keyframe a of session A, keyframe b of session B):
+
+1. the ``s`` smallest local-descriptor distances give keypoint correspondences (b -> a);
+2. ``correspondence_filter: clique`` keeps the largest set whose pairwise lengths agree within
+   ``consistency_tau`` (max clique; needed since only 5-55 % of the s best are inliers with
+   today's descriptors), ``none`` keeps all s (the paper's plain SVD);
+3. Kabsch SVD on them -> ``T_a_b_svd`` (reason ``svd`` when fewer than ``min_correspondences``
+   or degenerate);
+4. GICP (small_gicp, target = cloud a, source = cloud b) from ``T_a_b_svd`` -> ``T_a_b``
+   (``gicp_failed``: non-finite, no inliers or out of iterations), then the thresholds
+   ``min_inlier_ratio`` (``inlier_ratio``) and ``max_gicp_error`` (``gicp_error``);
+5. PCM over the survivors of one session pair: consistency through both sessions' odometry,
+   maximum clique; the others get ``consistency``. Survivors of the clique are ``accepted``.
+
+Reads ``WORK/candidates/<a>__<b>-<method>.parquet``, ``WORK/keyframes/<session>.parquet`` and
+``WORK/descriptors/<session>-<method>.parquet``; writes ``WORK/verification/<a>__<b>-<method>
+.parquet`` (table ``verification``), recomputed only when its key (schema metadata
+``gmld.key``: config, selected candidates, the candidates file's own key, keyframe poses)
+changes.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import time
+from collections import Counter
+from collections.abc import Callable, Iterable, Mapping
+from dataclasses import dataclass, field
+from itertools import combinations
+from pathlib import Path
+from typing import Literal, TypeVar
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from gmld_logs.errors import StageError
+from gmld_logs.geometry import consistency as cons
+from gmld_logs.geometry.gicp import GicpCloud, gicp_align, information_from_hessian, preprocess
+from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
+from gmld_logs.tables import (
+    atomic_path,
+    check_table,
+    matrices_from_column,
+    points_of,
+    read_table,
+    schema_version,
+    table_schema,
+    transforms_column,
+    writer_options,
+)
+
+F64 = NDArray[np.float64]
+Progress = Callable[[int, int], None]
+REASONS = ("accepted", "svd", "gicp_failed", "inlier_ratio", "gicp_error", "consistency")
+_KEY_VERSION = "verify/1"
+_V = TypeVar("_V")
+
+
+class VerifyConfig(BaseModel):
+    """Settings of the verify stage.
+
+    ``min_inlier_ratio`` and ``max_gicp_error`` must be calibrated on simulated data (true and
+    false pairs). Starting values from ``data/val/urban-101`` and ``suburban-102`` (hdl64,
+    0.3 m voxel; GICP from the ground truth perturbed by 0.5 m / 2 deg for keyframes < 10 m
+    apart, from a random yaw for keyframes > 80 m apart; 5-95 % ranges): true pairs had inlier
+    ratio 0.75-0.92 and error per inlier 0.12-0.21 (max 0.22), false ones 0.23-0.46 and
+    0.42-2.3 (the ground plane alone matches ~30 % of the points whatever the pose). Error
+    units: small_gicp's ``0.5 r^T M r`` with unit-scale plane covariances, so the value depends
+    on the voxel and the sensor noise: recalibrate when either changes.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    s: int = Field(256, ge=3, description="Keypoint correspondences: the s best descriptor pairs.")
+    correspondence_filter: Literal["none", "clique"] = Field(
+        "clique", description="clique: max clique of length-consistent pairs; none: plain SVD."
+    )
+    consistency_tau: float = Field(
+        1.0, gt=0, description="Length consistency tolerance |d_a - d_b| (m)."
+    )
+    clique_exact_limit: int = Field(
+        100, ge=1, description="Max clique: exact search up to this many vertices after pruning."
+    )
+    min_correspondences: int = Field(
+        6, ge=3, description="Fewer consistent correspondences: rejected (svd)."
+    )
+    voxel: float = Field(0.3, gt=0, description="GICP downsampling voxel (m).")
+    covariance_neighbors: int = Field(20, ge=5, description="Neighbours per point covariance.")
+    max_correspondence_distance: float = Field(1.0, gt=0, description="GICP (m).")
+    max_iterations: int = Field(30, ge=1, description="GICP iterations.")
+    num_threads: int = Field(1, ge=1, description="small_gicp threads.")
+    min_inlier_ratio: float = Field(
+        0.6,
+        ge=0,
+        le=1,
+        description="Share of source points with a GICP match (calibrate).",
+    )
+    max_gicp_error: float = Field(
+        0.35, gt=0, description="GICP error (0.5 r^T M r) per inlier (calibrate)."
+    )
+    pcm: bool = Field(True, description="Run pairwise consistency maximisation.")
+    pcm_sigma_t: float = Field(0.02, ge=0, description="Odometry translation std per metre.")
+    pcm_sigma_r_deg: float = Field(0.02, ge=0, description="Odometry rotation std per metre (deg).")
+    pcm_floor_t: float = Field(0.2, gt=0, description="Std of every loop closure (m).")
+    pcm_floor_r_deg: float = Field(0.5, gt=0, description="Std of every loop closure (deg).")
+    pcm_use_gicp_covariance: bool = Field(
+        True, description="Add each loop closure's inverse GICP information to its floor."
+    )
+    pcm_quantile: float = Field(0.99, gt=0, lt=1, description="Chi-square quantile (6 dof).")
+    pcm_min_clique: int = Field(
+        1, ge=1, description="Accept nothing from a pair whose consistent set is smaller."
+    )
+
+    def pcm_noise(self) -> cons.PcmNoise:
+        """The PCM noise model in SI units."""
+        return cons.PcmNoise(
+            sigma_t=self.pcm_sigma_t,
+            sigma_r=float(np.radians(self.pcm_sigma_r_deg)),
+            floor_t=self.pcm_floor_t,
+            floor_r=float(np.radians(self.pcm_floor_r_deg)),
+        )
+
+
+@dataclass
+class SessionInputs:
+    """What verify needs of one session: odometry poses, descriptions, preprocessed clouds."""
+
+    session: str
+    keyframes: NDArray[np.int64]  # (n,) sorted
+    T_odom_sensor: F64  # (n, 4, 4)
+    path_m: F64  # (n,) distance travelled along the keyframes
+    descriptions: Mapping[int, KeyframeDescription]
+    clouds: Mapping[int, GicpCloud]
+
+    def rows(self, keyframes: Iterable[int]) -> NDArray[np.int64]:
+        """Row of every keyframe in ``keyframes``/``T_odom_sensor``/``path_m``."""
+        k = np.asarray(list(keyframes), np.int64)
+        if len(k) == 0:
+            return k
+        idx = np.searchsorted(self.keyframes, k)
+        last = max(len(self.keyframes) - 1, 0)
+        bad = (idx > last) if len(self.keyframes) else np.ones(len(k), bool)
+        if len(self.keyframes):
+            bad |= self.keyframes[np.minimum(idx, last)] != k
+        if bad.any():
+            raise StageError(
+                f"session {self.session}: keyframe {int(k[bad][0])} not in its keyframes "
+                "table; re-run `gmld merge` from the candidates stage"
+            )
+        return idx
+
+
+@dataclass(frozen=True)
+class Registration:
+    """One candidate after SVD and GICP, before PCM."""
+
+    correspondences: int
+    T_svd: F64
+    T: F64
+    gicp_error: float
+    inlier_ratio: float
+    information: F64
+    reason: str  # "accepted" = passed every per-candidate check
+
+
+@dataclass
+class VerifySummary:
+    """Counts and seconds of one ``run_verify``."""
+
+    pairs: int = 0
+    pairs_computed: int = 0
+    pairs_reused: int = 0
+    candidates: int = 0
+    accepted: int = 0
+    reasons: dict[str, int] = field(default_factory=dict)
+    seconds: float = 0.0  # everything, loading and preprocessing the clouds included
+    seconds_registration: float = 0.0  # correspondences, SVD, GICP and PCM only
+
+
+_NAN4 = np.full((4, 4), np.nan)
+_NAN6 = np.full((6, 6), np.nan)
+
+
+# --------------------------------------------------------------------------- per candidate
+def best_correspondences(
+    desc_a: KeyframeDescription, desc_b: KeyframeDescription, s: int
+) -> tuple[F64, F64]:
+    """Keypoints ``(src in b, dst in a)`` of the ``s`` smallest descriptor distances."""
+    fa = np.asarray(desc_a.descriptors, np.float32)
+    fb = np.asarray(desc_b.descriptors, np.float32)
+    if len(fa) == 0 or len(fb) == 0:
+        return np.zeros((0, 3)), np.zeros((0, 3))
+    d2 = (fa * fa).sum(1)[:, None] + (fb * fb).sum(1)[None] - 2.0 * (fa @ fb.T)
+    flat = d2.reshape(-1)
+    k = min(s, flat.size)
+    top = np.argpartition(flat, k - 1)[:k] if k < flat.size else np.arange(flat.size)
+    top = top[np.argsort(flat[top], kind="stable")]
+    ia, ib = np.divmod(top, len(fb))
+    return (
+        np.asarray(desc_b.keypoints, np.float64)[ib],
+        np.asarray(desc_a.keypoints, np.float64)[ia],
+    )
+
+
+def coarse_pose(src: F64, dst: F64, cfg: VerifyConfig) -> tuple[F64 | None, int]:
+    """SVD pose ``T_a_b`` on the (filtered) correspondences and how many it used."""
+    if cfg.correspondence_filter == "clique" and len(src) >= cfg.min_correspondences:
+        members = cons.consistent_correspondences(
+            src, dst, cfg.consistency_tau, cfg.clique_exact_limit
+        ).members
+        src, dst = src[members], dst[members]
+    if len(src) < cfg.min_correspondences:
+        return None, len(src)
+    return cons.kabsch(src, dst), len(src)
+
+
+def register_candidate(
+    desc_a: KeyframeDescription,
+    desc_b: KeyframeDescription,
+    cloud_a: GicpCloud,
+    cloud_b: GicpCloud,
+    cfg: VerifyConfig,
+) -> Registration:
+    """SVD then GICP of one candidate, with its per-candidate verdict."""
+    src, dst = best_correspondences(desc_a, desc_b, cfg.s)
+    T_svd, used = coarse_pose(src, dst, cfg)
+    if T_svd is None:
+        return Registration(used, _NAN4, _NAN4, np.nan, np.nan, _NAN6, "svd")
+    res = gicp_align(
+        cloud_a,
+        cloud_b,
+        T_svd,
+        max_correspondence_distance=cfg.max_correspondence_distance,
+        max_iterations=cfg.max_iterations,
+        num_threads=cfg.num_threads,
+    )
+    T = res.T_target_source
+    finite = bool(np.isfinite(T).all() and np.isfinite(res.H).all() and np.isfinite(res.error))
+    info = information_from_hessian(res.H) if finite else _NAN6
+    out_of_iterations = not res.converged and res.iterations >= cfg.max_iterations - 1
+    if not finite or res.num_inliers == 0 or out_of_iterations:
+        reason = "gicp_failed"
+    elif res.inlier_ratio < cfg.min_inlier_ratio:
+        reason = "inlier_ratio"
+    elif res.error_per_inlier > cfg.max_gicp_error:
+        reason = "gicp_error"
+    else:
+        reason = "accepted"
+    return Registration(
+        used,
+        T_svd,
+        T if finite else _NAN4,
+        res.error_per_inlier,
+        res.inlier_ratio,
+        info,
+        reason,
+    )
+
+
+# --------------------------------------------------------------------------- per pair
+def _covariances(info: F64) -> F64:
+    """Inverses of ``(m, 6, 6)`` informations, regularised (singular directions: huge variance)."""
+    lam = 1e-9 * np.maximum(np.trace(info, axis1=1, axis2=2) / 6.0, 1e-12)
+    return np.asarray(np.linalg.inv(info + lam[:, None, None] * np.eye(6)), np.float64)
+
+
+def pcm_accept(
+    a: SessionInputs,
+    b: SessionInputs,
+    keyframes_a: NDArray[np.int64],
+    keyframes_b: NDArray[np.int64],
+    T_a_b: F64,
+    information: F64 | None,
+    cfg: VerifyConfig,
+) -> NDArray[np.bool_]:
+    """PCM over loop closures of one session pair: which are in the maximum consistent set."""
+    m = len(T_a_b)
+    if m == 0:
+        return np.zeros(0, bool)
+    ra, rb = a.rows(keyframes_a), b.rows(keyframes_b)
+    cov = _covariances(information) if information is not None else None
+    d2 = cons.pcm_mahalanobis(
+        T_a_b,
+        a.T_odom_sensor[ra],
+        b.T_odom_sensor[rb],
+        a.path_m[ra],
+        b.path_m[rb],
+        cfg.pcm_noise(),
+        Z_cov=cov,
+    )
+    clique = cons.max_clique(cons.pcm_adjacency(d2, cfg.pcm_quantile), cfg.clique_exact_limit)
+    keep = np.zeros(m, bool)
+    if len(clique.members) >= cfg.pcm_min_clique:
+        keep[clique.members] = True
+    return keep
+
+
+def verify_pair(
+    a: SessionInputs,
+    b: SessionInputs,
+    candidates: pa.Table,
+    cfg: VerifyConfig,
+    progress: Progress | None = None,
+) -> pa.Table:
+    """The ``verification`` table of one session pair's selected ``candidates`` rows."""
+    sel = candidates.filter(pc.equal(candidates["selected"], True))
+    kf_a = np.asarray(sel["keyframe_a"].to_numpy(), np.int64)
+    kf_b = np.asarray(sel["keyframe_b"].to_numpy(), np.int64)
+    regs: list[Registration] = []
+    for n, (ka, kb) in enumerate(zip(kf_a.tolist(), kf_b.tolist(), strict=True)):
+        regs.append(
+            register_candidate(
+                _get(a.descriptions, ka, a, "descriptions"),
+                _get(b.descriptions, kb, b, "descriptions"),
+                _get(a.clouds, ka, a, "clouds"),
+                _get(b.clouds, kb, b, "clouds"),
+                cfg,
+            )
+        )
+        if progress is not None:
+            progress(n + 1, len(kf_a))
+    reasons = np.array([r.reason for r in regs], dtype=object)
+    T = np.stack([r.T for r in regs]) if regs else np.zeros((0, 4, 4))
+    info = np.stack([r.information for r in regs]) if regs else np.zeros((0, 6, 6))
+    passed = np.flatnonzero(reasons == "accepted")
+    if cfg.pcm and len(passed):
+        keep = pcm_accept(
+            a,
+            b,
+            kf_a[passed],
+            kf_b[passed],
+            T[passed],
+            info[passed] if cfg.pcm_use_gicp_covariance else None,
+            cfg,
+        )
+        reasons[passed[~keep]] = "consistency"
+    accepted = reasons == "accepted"
+    table = pa.table(
+        {
+            "session_a": pa.array([a.session] * len(regs), pa.string()),
+            "keyframe_a": pa.array(kf_a, pa.int32()),
+            "session_b": pa.array([b.session] * len(regs), pa.string()),
+            "keyframe_b": pa.array(kf_b, pa.int32()),
+            "inter_scan_distance": sel["inter_scan_distance"].combine_chunks(),
+            "correspondences": pa.array([r.correspondences for r in regs], pa.int32()),
+            "T_a_b_svd": transforms_column(
+                np.stack([r.T_svd for r in regs]) if regs else np.zeros((0, 4, 4))
+            ),
+            "T_a_b": transforms_column(T),
+            "gicp_error": pa.array([r.gicp_error for r in regs], pa.float64()),
+            "inlier_ratio": pa.array([r.inlier_ratio for r in regs], pa.float64()),
+            "information": pa.FixedSizeListArray.from_arrays(
+                pa.array(np.ascontiguousarray(info, np.float64).reshape(-1)), 36
+            ),
+            "accepted": pa.array(accepted, pa.bool_()),
+            "reason": pa.array(reasons.tolist(), pa.string()),
+        }
+    )
+    return check_table("verification", table)
+
+
+def _get(mapping: Mapping[int, _V], key: int, inputs: SessionInputs, what: str) -> _V:
+    try:
+        return mapping[key]
+    except KeyError:
+        raise StageError(
+            f"session {inputs.session}: keyframe {key} has no {what} (stale work directory); "
+            "re-run `gmld merge` from the describe stage"
+        ) from None
+
+
+# --------------------------------------------------------------------------- work directory
+def candidates_path(work: Path, session_a: str, session_b: str, method: str) -> Path:
+    """The candidates table of a session pair (``session_a < session_b``)."""
+    return work / "candidates" / f"{session_a}__{session_b}-{method}.parquet"
+
+
+def verification_path(work: Path, session_a: str, session_b: str, method: str) -> Path:
+    """The verification table of a session pair (``session_a < session_b``)."""
+    return work / "verification" / f"{session_a}__{session_b}-{method}.parquet"
+
+
+def _keyframes_path(work: Path, session: str) -> Path:
+    path = work / "keyframes" / f"{session}.parquet"
+    if not path.exists():
+        raise StageError(f"{path}: no such keyframes table; run `gmld ingest` first")
+    return path
+
+
+def _odometry(work: Path, session: str) -> tuple[NDArray[np.int64], F64, NDArray[np.int64]]:
+    """Sorted keyframes, their ``T_odom_sensor`` and stamps."""
+    path = _keyframes_path(work, session)
+    try:
+        table = pq.read_table(path, columns=["keyframe", "stamp_ns", "T_odom_sensor"])
+    except (OSError, pa.ArrowInvalid, KeyError) as err:
+        raise StageError(f"{path}: cannot read keyframes ({err}); re-run `gmld ingest`") from err
+    kf = np.asarray(table["keyframe"].to_numpy(), np.int64)
+    order = np.argsort(kf, kind="stable")
+    T = matrices_from_column(table["T_odom_sensor"])[order]
+    return kf[order], T, np.asarray(table["stamp_ns"].to_numpy(), np.int64)[order]
+
+
+def load_session_inputs(
+    work: Path, session: str, method: str, keyframes: Iterable[int], cfg: VerifyConfig
+) -> SessionInputs:
+    """Odometry of every keyframe; descriptions and preprocessed clouds of ``keyframes`` only."""
+    needed = sorted({int(k) for k in keyframes})
+    kf, T, _ = _odometry(work, session)
+    steps = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
+    path_m = np.concatenate([[0.0], np.cumsum(steps)])
+    desc_path = descriptors_path(work, session, method)
+    if not desc_path.exists():
+        raise StageError(
+            f"{desc_path}: no such descriptors table; run `gmld merge` (describe stage) first"
+        )
+    wanted = set(needed)
+    descriptions = {k: d for k, d in read_descriptions(desc_path) if k in wanted}
+    clouds: dict[int, GicpCloud] = {}
+    if needed:
+        path = _keyframes_path(work, session)
+        table = pq.read_table(
+            path, columns=["keyframe", "points"], filters=[("keyframe", "in", needed)]
+        )
+        for k, pts in zip(table["keyframe"].to_pylist(), table["points"], strict=True):
+            clouds[int(k)] = preprocess(
+                points_of(pts), cfg.voxel, cfg.covariance_neighbors, cfg.num_threads
+            )
+    return SessionInputs(session, kf, T, path_m, descriptions, clouds)
+
+
+def _selected(table: pa.Table) -> pa.Table:
+    return table.filter(pc.equal(table["selected"], True))
+
+
+def _digest(*arrays: NDArray[np.generic]) -> str:
+    h = hashlib.sha256()
+    for arr in arrays:
+        h.update(np.ascontiguousarray(arr).tobytes())
+    return h.hexdigest()
+
+
+def pair_key(
+    work: Path, session_a: str, session_b: str, candidates: pa.Table, path: Path, cfg: VerifyConfig
+) -> str:
+    """Cache key of a pair's verification: config, selected candidates, keyframe poses."""
+    meta = pq.read_schema(path).metadata or {}
+    sel = _selected(candidates)
+    odom = {}
+    for session in (session_a, session_b):
+        kf, T, stamps = _odometry(work, session)
+        odom[session] = _digest(kf, T, stamps)
+    text = json.dumps(
+        {
+            "stage": _KEY_VERSION,
+            "schema": schema_version(),
+            "config": cfg.model_dump(mode="json"),
+            "candidates_key": meta.get(b"gmld.key", b"").decode(),
+            "candidates": _digest(
+                np.asarray(sel["keyframe_a"].to_numpy(), np.int64),
+                np.asarray(sel["keyframe_b"].to_numpy(), np.int64),
+                np.asarray(sel["inter_scan_distance"].to_numpy(), np.float32),
+                np.asarray(sel["model_id"].to_pylist(), dtype=str),
+            ),
+            "odometry": odom,
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def stored_key(path: Path) -> str | None:
+    """``gmld.key`` of an existing Parquet file (None when absent or unreadable)."""
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except (OSError, pa.ArrowInvalid):
+        return None
+    key = meta.get(b"gmld.key")
+    return key.decode() if key is not None else None
+
+
+def write_verification(table: pa.Table, path: Path, key: str) -> None:
+    """Write a verification table atomically with ``gmld.key`` in its schema metadata."""
+    table = check_table("verification", table)
+    meta = dict(table_schema("verification").metadata or {})
+    meta[b"gmld.key"] = key.encode()
+    with atomic_path(path) as tmp:
+        pq.write_table(table.replace_schema_metadata(meta), tmp, **writer_options("verification"))
+
+
+def run_verify(
+    work: Path,
+    sessions: Iterable[str],
+    cfg: VerifyConfig,
+    method: str,
+    progress: Progress | None = None,
+    intra_session: bool = False,
+) -> VerifySummary:
+    """Verify the candidates of every session pair; reuse pairs whose key is unchanged.
+
+    ``intra_session``: also the pairs ``(s, s)`` (when the candidates stage made them; PCM then
+    treats both ends' odometry as independent, an approximation).
+    """
+    start = time.perf_counter()
+    names = sorted(set(sessions))
+    pairs = list(combinations(names, 2))
+    if intra_session:
+        pairs = sorted(pairs + [(s, s) for s in names])
+    summary = VerifySummary(pairs=len(pairs))
+    reasons: Counter[str] = Counter()
+    todo: list[tuple[str, str, pa.Table, str, Path]] = []
+    for sa, sb in pairs:
+        cpath = candidates_path(work, sa, sb, method)
+        if not cpath.exists():
+            raise StageError(
+                f"{cpath}: no such candidates table; run `gmld merge` (candidates stage) first"
+            )
+        cands = read_table("candidates", cpath)
+        key = pair_key(work, sa, sb, cands, cpath, cfg)
+        out = verification_path(work, sa, sb, method)
+        if out.exists() and stored_key(out) == key:
+            done = read_table("verification", out)
+            summary.pairs_reused += 1
+            summary.candidates += done.num_rows
+            reasons.update(done["reason"].to_pylist())
+            continue
+        todo.append((sa, sb, _selected(cands), key, out))
+    needed: dict[str, set[int]] = {}
+    uses: Counter[str] = Counter()
+    for sa, sb, sel, _, _ in todo:
+        needed.setdefault(sa, set()).update(sel["keyframe_a"].to_pylist())
+        needed.setdefault(sb, set()).update(sel["keyframe_b"].to_pylist())
+        uses.update({sa, sb})
+    total = sum(t[2].num_rows for t in todo)
+    loaded: dict[str, SessionInputs] = {}
+    done_rows = 0
+
+    def inputs(session: str) -> SessionInputs:
+        if session not in loaded:
+            loaded[session] = load_session_inputs(work, session, method, needed[session], cfg)
+        return loaded[session]
+
+    for sa, sb, sel, key, out in todo:
+        a, b = inputs(sa), inputs(sb)  # loading is not registration time
+        t0 = time.perf_counter()
+        offset = done_rows
+
+        def step(n: int, _total: int, offset: int = offset) -> None:
+            if progress is not None:
+                progress(offset + n, total)
+
+        table = verify_pair(a, b, sel, cfg, step)
+        summary.seconds_registration += time.perf_counter() - t0
+        done_rows += sel.num_rows
+        write_verification(table, out, key)
+        summary.pairs_computed += 1
+        summary.candidates += table.num_rows
+        reasons.update(table["reason"].to_pylist())
+        for session in {sa, sb}:  # free a session's clouds after its last pair
+            uses[session] -= 1
+            if uses[session] == 0:
+                loaded.pop(session, None)
+    summary.reasons = {r: reasons.get(r, 0) for r in REASONS}
+    summary.accepted = summary.reasons["accepted"]
+    summary.seconds = time.perf_counter() - start
+    return summary
