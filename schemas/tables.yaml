@@ -103,7 +103,7 @@ tables:
       - {name: inlier_ratio, type: float64, doc: Share of source points with a GICP correspondence.}
       - {name: information, type: "float64[36]", doc: 6x6 information of T_a_b from the GICP Hessian.}
       - {name: accepted, type: bool, doc: A verified loop closure.}
-      - {name: reason, type: string, doc: "accepted, or why not: svd, gicp_failed, inlier_ratio, gicp_error, consistency."}
+      - {name: reason, type: string, doc: "accepted, or why not: svd, gicp_failed, distance (registered keyframes farther apart than max_distance), inlier_ratio, gicp_error, consistency."}
   loop_closures:
     description: Verified inter-session loop closures (an output of `gmld merge`).
     columns:

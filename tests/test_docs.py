@@ -11,7 +11,9 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
-@pytest.mark.parametrize("tool", ["gen_table_docs.py", "gen_channel_schemas.py"])
+@pytest.mark.parametrize(
+    "tool", ["gen_table_docs.py", "gen_channel_schemas.py", "gen_merge_config.py"]
+)
 def test_generated_files_are_current(tool: str) -> None:
     run = subprocess.run(
         [sys.executable, str(ROOT / "tools" / tool), "--check"],

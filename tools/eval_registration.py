@@ -4,7 +4,9 @@ Usage: .venv/bin/python tools/eval_registration.py [--model PATH] [--sim data/va
        [--max-pairs 200] [--methods gmld,fpfh]
 Pairs: all keyframe pairs within 5 m in the ground truth (inter-session, plus intra-session
 revisits at least 30 keyframes apart). Prints recall (RE < 5 deg and TE < 2 m), mean TE and RE
-of the recalled pairs, per data set and method, as a Markdown table.
+of the recalled pairs, per data set and method, as a Markdown table. Two estimators per method:
+`svd` is the paper's (SVD on all s best correspondences), `svd+clique` first keeps the maximum
+clique of length-consistent correspondences (the verify stage's coarse pose, still no GICP).
 """
 
 from __future__ import annotations
@@ -33,6 +35,7 @@ from gmld_logs.model.registration import register_from_descriptors
 from gmld_logs.model.train import TRUTH, registration_errors
 from gmld_logs.stages.describe import Describer
 from gmld_logs.stages.fpfh import FpfhDescriber
+from gmld_logs.stages.verify import VerifyConfig, best_correspondences, coarse_pose
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -57,9 +60,21 @@ def data_sets(sim: list[Path], balm: Path | None) -> list[tuple[str, pl.DataFram
     return out
 
 
+def _summary(re: list[float], te: list[float], seconds: float) -> dict[str, float]:
+    re_a, te_a = np.asarray(re), np.asarray(te)
+    ok = (re_a < 5.0) & (te_a < 2.0)
+    return {
+        "pairs": len(re),
+        "recall": float(ok.mean()) if len(ok) else float("nan"),
+        "te": float(te_a[ok].mean()) if ok.any() else float("nan"),
+        "re": float(re_a[ok].mean()) if ok.any() else float("nan"),
+        "seconds": seconds,
+    }
+
+
 def evaluate(
     keyframes: pl.DataFrame, describer: Describer, max_pairs: int, s: int, seed: int = 0
-) -> dict[str, float]:
+) -> dict[str, dict[str, float]]:
     T = transforms_of(keyframes["T_world_sensor"])
     pairs = mine_pairs(
         T, keyframes["session"].to_numpy(), max_distance=5.0, clouds=None, min_index_gap=30
@@ -68,7 +83,8 @@ def evaluate(
         pairs = pairs.sample(max_pairs, seed=seed)
     clouds = clouds_of(keyframes["points"])
     cache: dict[int, object] = {}
-    re, te = [], []
+    re, te, re_c, te_c = [], [], [], []
+    cfg = VerifyConfig(s=s)
     t0 = time.perf_counter()
     for i, j, T_flat in pairs.select("i", "j", "T_j_i").iter_rows():
         for k in (i, j):
@@ -82,18 +98,18 @@ def evaluate(
             torch.from_numpy(b.descriptors),
             s=s,
         )  # type: ignore[attr-defined]
-        r, t = registration_errors(T_est.double().numpy(), np.asarray(T_flat).reshape(4, 4))
+        T_gt = np.asarray(T_flat).reshape(4, 4)
+        r, t = registration_errors(T_est.double().numpy(), T_gt)
         re.append(r)
         te.append(t)
-    re_a, te_a = np.asarray(re), np.asarray(te)
-    ok = (re_a < 5.0) & (te_a < 2.0)
-    return {
-        "pairs": len(re),
-        "recall": float(ok.mean()) if len(ok) else float("nan"),
-        "te": float(te_a[ok].mean()) if ok.any() else float("nan"),
-        "re": float(re_a[ok].mean()) if ok.any() else float("nan"),
-        "seconds": time.perf_counter() - t0,
-    }
+        # clique-filtered SVD: verify's coarse pose T_a_b maps b into a, i.e. T_i_j; want T_j_i
+        src, dst = best_correspondences(b, a, s)  # keypoints of a (src) -> b (dst)
+        T_ji, _ = coarse_pose(src, dst, cfg)
+        r, t = (np.inf, np.inf) if T_ji is None else registration_errors(T_ji, T_gt)
+        re_c.append(r)
+        te_c.append(t)
+    seconds = time.perf_counter() - t0
+    return {"svd": _summary(re, te, seconds), "svd+clique": _summary(re_c, te_c, seconds)}
 
 
 def main() -> None:
@@ -110,16 +126,19 @@ def main() -> None:
     gmld = GmldDescriber(args.model)
     methods: dict[str, Describer] = {"gmld": gmld, "fpfh": FpfhDescriber(gmld)}
     balm = args.balm if args.balm.is_dir() else None
-    print("| data | method | pairs | recall | TE (m) | RE (deg) | time (s) |")
-    print("|---|---|---|---|---|---|---|")
+    print("| data | method | estimator | pairs | recall | TE (m) | RE (deg) | time (s) |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, keyframes in data_sets(args.sim, balm):
         for method in args.methods.split(","):
-            r = evaluate(keyframes, methods[method], args.max_pairs, args.s)
-            print(
-                f"| {name} | {method} | {r['pairs']} | {r['recall'] * 100:.1f} % | "
-                f"{r['te']:.3f} | {r['re']:.3f} | {r['seconds']:.0f} |",
-                flush=True,
-            )
+            for estimator, r in evaluate(
+                keyframes, methods[method], args.max_pairs, args.s
+            ).items():
+                print(
+                    f"| {name} | {method} | {estimator} | {r['pairs']} | "
+                    f"{r['recall'] * 100:.1f} % | {r['te']:.3f} | {r['re']:.3f} | "
+                    f"{r['seconds']:.0f} |",
+                    flush=True,
+                )
 
 
 if __name__ == "__main__":

@@ -15,7 +15,14 @@ try:  # recent typer (0.29 here) raises the exceptions of its own vendored copy 
 except ImportError:  # pragma: no cover - older typer on click itself
     from click.exceptions import ClickException  # type: ignore[assignment]
 
-from gmld_logs.cli import ingest_cmd, inspect_cmd, model_cmd, simulate_cmd
+from gmld_logs.cli import (
+    eval_cmd,
+    ingest_cmd,
+    inspect_cmd,
+    merge_cmd,
+    model_cmd,
+    simulate_cmd,
+)
 from gmld_logs.errors import GmldError
 
 app = typer.Typer(
@@ -30,6 +37,8 @@ app.command("ingest")(ingest_cmd.ingest)
 app.command("simulate")(simulate_cmd.simulate)
 app.command("train")(model_cmd.train)
 app.command("describe")(model_cmd.describe)
+app.command("merge")(merge_cmd.merge)
+app.command("eval")(eval_cmd.evaluate)
 
 INTERNAL_ERROR = 70
 

@@ -58,7 +58,15 @@ from gmld_logs.tables import (
 
 F64 = NDArray[np.float64]
 Progress = Callable[[int, int], None]
-REASONS = ("accepted", "svd", "gicp_failed", "inlier_ratio", "gicp_error", "consistency")
+REASONS = (
+    "accepted",
+    "svd",
+    "gicp_failed",
+    "distance",
+    "inlier_ratio",
+    "gicp_error",
+    "consistency",
+)
 _KEY_VERSION = "verify/1"
 _V = TypeVar("_V")
 
@@ -96,6 +104,12 @@ class VerifyConfig(BaseModel):
     max_correspondence_distance: float = Field(1.0, gt=0, description="GICP (m).")
     max_iterations: int = Field(30, ge=1, description="GICP iterations.")
     num_threads: int = Field(1, ge=1, description="small_gicp threads.")
+    max_distance: float = Field(
+        5.0,
+        gt=0,
+        description="Farthest keyframes a loop closure may join (m, from the registration): "
+        "the evaluation's revisit radius.",
+    )
     min_inlier_ratio: float = Field(
         0.6,
         ge=0,
@@ -247,6 +261,8 @@ def register_candidate(
     out_of_iterations = not res.converged and res.iterations >= cfg.max_iterations - 1
     if not finite or res.num_inliers == 0 or out_of_iterations:
         reason = "gicp_failed"
+    elif float(np.linalg.norm(T[:3, 3])) > cfg.max_distance:
+        reason = "distance"
     elif res.inlier_ratio < cfg.min_inlier_ratio:
         reason = "inlier_ratio"
     elif res.error_per_inlier > cfg.max_gicp_error:

@@ -1,0 +1,85 @@
+"""``gmld eval``: a merge's outputs against ground truth with the paper's protocols."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+from rich.console import Console
+from rich.progress import TaskID
+from rich.table import Table
+
+from gmld_logs.cli.progress import progress_bar
+
+
+def _format(value: float, unit: str) -> str:
+    if math.isnan(value):
+        return "-"
+    if unit == "count":
+        return f"{value:.0f}"
+    if unit == "ratio":
+        return f"{value:.3f}"
+    return f"{value:.3f} {unit}"
+
+
+def evaluate(
+    out: Annotated[Path, typer.Argument(help="Output directory of gmld merge.")],
+    truth: Annotated[
+        Path,
+        typer.Option(
+            help="Ground truth: simulator ground_truth.parquet, BALM ground_truth.csv or a "
+            "directory of <session>.tum files."
+        ),
+    ],
+    truth_format: Annotated[str, typer.Option(help="auto, sim, balm or tum.")] = "auto",
+    baselines: Annotated[
+        bool, typer.Option(help="Also Scan Context (place recognition) and FPFH + RANSAC.")
+    ] = False,
+    max_pairs: Annotated[
+        int, typer.Option(help="Registration pairs sampled (fixed seed); 0 skips registration.")
+    ] = 200,
+    method: Annotated[
+        str, typer.Option(help="Descriptors the merge used (gmld or fpfh).")
+    ] = "gmld",
+) -> int:
+    """ATE of the merged map, loop-closure errors, place recognition, registration -> OUT/eval/.
+
+    Example: gmld eval out --truth sim/ground_truth/ground_truth.parquet --baselines
+    """
+    from gmld_logs.errors import ConfigError
+    from gmld_logs.stages.evaluate import TruthFormat
+    from gmld_logs.stages.evaluate import evaluate as run_evaluation
+
+    formats: dict[str, TruthFormat] = {"auto": "auto", "sim": "sim", "balm": "balm", "tum": "tum"}
+    if truth_format not in formats:
+        raise ConfigError(f"--truth-format {truth_format}: choose auto, sim, balm or tum")
+    console = Console(highlight=False)
+    with progress_bar(console) as bar:
+        tasks: dict[str, TaskID] = {}
+
+        def report(label: str, done: int, total: int) -> None:
+            if label not in tasks:
+                tasks[label] = bar.add_task(label, total=total)
+            bar.update(tasks[label], completed=done, total=total)
+
+        summary = run_evaluation(
+            out,
+            truth,
+            truth_format=formats[truth_format],
+            baselines=baselines,
+            max_pairs=max_pairs,
+            method=method,
+            progress=report,
+        )
+    table = Table(title=f"gmld eval {out}")
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for name, value, unit in summary.summary_rows():
+        table.add_row(name, _format(value, unit))
+    console.print(table)
+    for note in summary.notes:
+        console.print(f"note: {note}", markup=False)
+    console.print(f"wrote {out / 'eval'} ({summary.seconds:.1f} s)", markup=False)
+    return 0

@@ -1,0 +1,1064 @@
+"""The candidates stage (`gmld merge`, stage 1): keyframe pairs of two sessions that look alike.
+
+Inter-scan distance (GMLD III-D): keyframes with local descriptors ``F`` (n_a x D) and ``G``
+(n_b x D) have the distance matrix ``D_ij = |f_i - g_j|``; their inter-scan distance is the mean of
+the ``s`` smallest entries of ``D`` (of all entries when ``n_a * n_b < s``).
+
+Per session pair (``session_a < session_b``; ``session_a == session_b`` for intra-session pairs):
+
+1. Both descriptor files are streamed once: a pooled global descriptor per keyframe is computed
+   and the local descriptors are copied to a temporary raw float32 file that is memory-mapped, so
+   later random access by keyframe costs no Parquet decoding and little resident memory.
+2. Prefilter: ``global`` retrieves the ``top_k`` nearest keyframes by global-descriptor distance
+   for every keyframe of either session (both directions, union); ``exhaustive`` takes all pairs.
+3. Exact inter-scan distance of every retrieved pair (see ``_Scorer``): blocks of
+   ``block_keyframes`` keyframes of each session are held in memory as zero-padded bfloat16
+   tensors; a batch of pairs with similar keypoint counts gets its similarity matrices ``F G^T``
+   from one batched matmul (padding scores 0, below every threshold used, so padded rows and
+   columns never enter the top ``s``, like ``+inf`` distances). Maxima over groups of 16 rows
+   and column maxima give a provable bound on the s-th best entry; only entries that can still
+   be among the ``s`` best (the bfloat16 rounding error is bounded rigorously) are recomputed
+   exactly from the float32 descriptors, and the ``s`` smallest exact distances are averaged.
+   The result equals a brute-force float64 computation to about 1e-7.
+4. Selection (see ``select_candidates``).
+
+Output ``WORK/candidates/<a>__<b>-<method>.parquet`` (table ``candidates``): every retrieved pair
+with its exact distance and ``selected`` flag. The Parquet schema metadata ``gmld.key`` holds a
+hash of both sessions' descriptor model ids, keyframe ids and keypoint counts and of the
+distance-relevant configuration; a file with the same key is reused. ``gmld.threshold`` holds the
+threshold its ``selected`` column was made with: a changed threshold only re-selects.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import itertools
+import json
+import math
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import torch
+from numpy.typing import NDArray
+from pydantic import BaseModel, ConfigDict, Field
+
+from gmld_logs.errors import SchemaError, StageError
+from gmld_logs.stages.describe import descriptors_path
+from gmld_logs.tables import atomic_path, check_table, read_table, writer_options
+
+#: ``progress(label, done, total)``: keyframe pairs scored so far for the session pair ``label``.
+Progress = Callable[[str, int, int], None]
+Pooling = Literal["mean", "gem", "mean_max"]
+
+#: Bump when the output of an unchanged configuration changes (invalidates cached files).
+STAGE_VERSION = 1
+KEY_META = b"gmld.key"
+THRESHOLD_META = b"gmld.threshold"
+#: Config fields that change the retrieved pairs or their distances (the cache key).
+_KEY_FIELDS = {"method", "s", "prefilter", "pooling", "top_k", "intra_session", "min_index_gap"}
+#: Unit roundoff of bfloat16 (8-bit significand) and float32.
+_U_BF16 = 2.0**-8
+_U_F32 = 2.0**-24
+#: Rows per row group of the similarity matrix (the first, full-matrix reduction).
+_GROUP = 16
+#: Descriptors whose squared norms all lie within this of 1 take the similarity path.
+_UNIT_TOL = 1e-2
+
+
+class CandidatesConfig(BaseModel):
+    """Configuration of the candidates stage.
+
+    ``threshold`` is on the inter-scan distance (distances of L2-normalised descriptors lie in
+    [0, 2]). The default 0.5 is provisional, to be calibrated on simulated sessions with ground
+    truth for each trained model (it only changes ``selected``; a new value re-selects without
+    rescoring). It lies between the training loss's positive (0.1) and negative (1.4) margins;
+    measured on simulated data (two HDL-64E sessions of a procedural drive, 120 x 155
+    keyframes, shipped weights gmld-cpu.pt): true pairs (< 5 m) median 0.50, other pairs median
+    0.58 and 1 % quantile 0.20, so the shipped model cannot be calibrated: it does not separate.
+
+    ``pooling`` (global descriptor of the prefilter): on the same data ``gem`` kept the
+    exhaustive best match of 98.3 % of session_a keyframes at ``top_k`` 10 (``mean`` 97.5 %,
+    ``mean_max`` 97.5 %; all 100 % at 20); measure larger sessions with
+    ``tools/bench_candidates.py --work WORK``.
+    """
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    method: str = Field("gmld", description="Descriptor method (gmld or fpfh).")
+    s: int = Field(256, ge=1, description="Smallest descriptor distances averaged.")
+    threshold: float = Field(
+        0.5, gt=0, description="Inter-scan distance below which a pair can be a candidate."
+    )
+    prefilter: Literal["global", "exhaustive"] = Field(
+        "global", description="global: top_k by pooled descriptors; exhaustive: every pair."
+    )
+    pooling: Pooling = Field(
+        "gem", description="Global descriptor: mean, gem (sign-split GeM p=3) or mean_max."
+    )
+    top_k: int = Field(10, ge=1, description="Keyframes retrieved per keyframe and direction.")
+    intra_session: bool = Field(False, description="Also pairs within each session.")
+    min_index_gap: int = Field(
+        50, ge=1, description="Intra-session pairs: keyframe indices at least this far apart."
+    )
+    batch_pairs: int = Field(8, ge=1, description="Keyframe pairs per batched matmul.")
+    block_keyframes: int = Field(
+        256, ge=1, description="Keyframes per session held in memory at once (bfloat16)."
+    )
+    matmul_dtype: Literal["bfloat16", "float32"] = Field(
+        "bfloat16", description="Similarity matmul precision (results are exact either way)."
+    )
+    device: str = Field("cpu", description="torch device of the matmuls (cpu or cuda).")
+    threads: int | None = Field(
+        None,
+        ge=1,
+        description="Batches scored in parallel, each single-threaded on CPU "
+        "(default: torch's thread count).",
+    )
+
+
+@dataclass(frozen=True)
+class PairSummary:
+    """What the stage did for one session pair."""
+
+    session_a: str
+    session_b: str
+    path: Path
+    rows: int
+    selected: int
+    status: Literal["computed", "reused", "reselected"]
+    seconds: float
+
+
+@dataclass(frozen=True)
+class CandidatesSummary:
+    """Counts and seconds of one run of the stage."""
+
+    pairs: tuple[PairSummary, ...]
+    seconds: float
+
+    @property
+    def rows(self) -> int:
+        """Keyframe pairs scored (all files)."""
+        return sum(p.rows for p in self.pairs)
+
+    @property
+    def selected(self) -> int:
+        """Loop-closure candidates (all files)."""
+        return sum(p.selected for p in self.pairs)
+
+    @property
+    def reused(self) -> list[tuple[str, str]]:
+        """Session pairs whose file was reused (possibly re-selected), not recomputed."""
+        return [(p.session_a, p.session_b) for p in self.pairs if p.status != "computed"]
+
+    @property
+    def computed(self) -> list[tuple[str, str]]:
+        """Session pairs computed in this run."""
+        return [(p.session_a, p.session_b) for p in self.pairs if p.status == "computed"]
+
+
+def candidates_path(work: Path, session_a: str, session_b: str, method: str) -> Path:
+    """Where the candidates of a session pair live (sessions in sorted order)."""
+    a, b = sorted((session_a, session_b))
+    return work / "candidates" / f"{a}__{b}-{method}.parquet"
+
+
+# --------------------------------------------------------------------------------------------
+# Descriptor files
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class _Meta:
+    """The cheap columns of a descriptors file (what the cache key needs)."""
+
+    path: Path
+    keyframes: NDArray[np.int64]
+    counts: NDArray[np.int64]
+    model_id: str
+
+    def fingerprint(self) -> dict[str, object]:
+        digest = hashlib.sha256()
+        digest.update(self.keyframes.astype("<i8").tobytes())
+        digest.update(self.counts.astype("<i8").tobytes())
+        return {
+            "model_id": self.model_id,
+            "keyframes": len(self.keyframes),
+            "rows": digest.hexdigest(),
+        }
+
+
+def _existing(work: Path, session: str, method: str) -> Path:
+    path = descriptors_path(work, session, method)
+    if not path.is_file():
+        raise StageError(
+            f"{path}: no descriptors for session {session} ({method}); run `gmld describe {work}`"
+        )
+    return path
+
+
+def _read_meta(work: Path, session: str, method: str) -> _Meta:
+    path = _existing(work, session, method)
+    try:
+        table = pq.read_table(path, columns=["keyframe", "model_id", "num_keypoints"])
+    except (OSError, pa.ArrowInvalid, KeyError) as err:
+        raise SchemaError(f"{path}: cannot read descriptors ({err})") from err
+    models = sorted(set(table["model_id"].to_pylist()))
+    if len(models) > 1:
+        raise StageError(
+            f"{path}: keyframes described by several models {models}; run `gmld describe {work}`"
+        )
+    return _Meta(
+        path,
+        table["keyframe"].to_numpy().astype(np.int64),
+        table["num_keypoints"].to_numpy().astype(np.int64),
+        models[0] if models else "",
+    )
+
+
+def pool_descriptors(desc: NDArray[np.float32], pooling: Pooling) -> NDArray[np.float32]:
+    """Global descriptor of one keyframe from its ``(n, D)`` local descriptors (L2-normalised).
+
+    ``mean``: the mean. ``gem``: generalised mean (p = 3) of the positive and of the negative
+    parts, concatenated (``2D``). ``mean_max``: normalised mean and normalised per-dimension max,
+    concatenated (``2D``).
+    """
+    x = np.asarray(desc, np.float32)
+    if len(x) == 0:
+        return np.zeros(x.shape[1] * (1 if pooling == "mean" else 2), np.float32)
+    if pooling == "mean":
+        out = x.mean(0)
+    elif pooling == "gem":
+        pos = np.cbrt(np.mean(np.maximum(x, 0) ** 3, 0))
+        neg = np.cbrt(np.mean(np.maximum(-x, 0) ** 3, 0))
+        out = np.concatenate([pos, neg])
+    else:
+        out = np.concatenate([_normalised(x.mean(0)), _normalised(x.max(0))])
+    return _normalised(out)
+
+
+def _normalised(v: NDArray[np.float32]) -> NDArray[np.float32]:
+    norm = float(np.linalg.norm(v))
+    return np.asarray(v / norm if norm > 0 else v, np.float32)
+
+
+@dataclass
+class _Session:
+    """One session's descriptors: memory-mapped local descriptors and global descriptors."""
+
+    name: str
+    meta: _Meta
+    dim: int
+    keyframes: NDArray[np.int64]  # (N,) in file order
+    counts: NDArray[np.int64]  # (N,) keypoints
+    starts: NDArray[np.int64]  # (N,) first row in ``raw``
+    global_desc: torch.Tensor  # (N, Dg) float32, unit rows
+    raw: NDArray[np.float32]  # (rows, D), a plain view of the memory-mapped raw file
+    max_norm: float
+    norm_dev: float  # max | |f|^2 - 1 |
+
+    @property
+    def unit(self) -> bool:
+        return self.norm_dev <= _UNIT_TOL
+
+    def rows(self, index: int) -> NDArray[np.float32]:
+        """Local descriptors of the keyframe at file position ``index``."""
+        start = int(self.starts[index])
+        return self.raw[start : start + int(self.counts[index])]
+
+
+def _load_session(
+    work: Path, session: str, cfg: CandidatesConfig, tmp: Path, meta: _Meta | None = None
+) -> _Session:
+    """Stream one descriptors file: global descriptors, local descriptors to a raw file."""
+    meta = meta or _read_meta(work, session, cfg.method)
+    path = meta.path
+    columns = ["keyframe", "num_keypoints", "descriptor_dim", "descriptors"]
+    raw_path = tmp / f"{session}.f32"
+    keyframes: list[NDArray[np.int64]] = []
+    counts: list[NDArray[np.int64]] = []
+    pooled: list[NDArray[np.float32]] = []
+    dims: set[int] = set()
+    max_norm = norm_dev = 0.0
+    try:
+        reader = pq.ParquetFile(path)
+        with raw_path.open("wb") as out:
+            for batch in reader.iter_batches(batch_size=16, columns=columns):
+                n = batch["num_keypoints"].to_numpy().astype(np.int64)
+                dim = batch["descriptor_dim"].to_numpy().astype(np.int64)
+                dims.update(dim.tolist())
+                flat = np.ascontiguousarray(batch["descriptors"].flatten().to_numpy(), np.float32)
+                if len(dims) > 1 or len(flat) != int((n * dim).sum()):
+                    raise StageError(
+                        f"{path}: descriptor lengths do not match num_keypoints x "
+                        f"descriptor_dim; run `gmld describe {work}` again"
+                    )
+                out.write(flat.data)
+                local = flat.reshape(-1, int(dim[0]) if len(dim) else 1)
+                sq = np.einsum("ij,ij->i", local, local)
+                if len(sq):
+                    max_norm = max(max_norm, float(np.sqrt(sq.max())))
+                    norm_dev = max(norm_dev, float(np.abs(sq - 1).max()))
+                pooled += [
+                    pool_descriptors(x, cfg.pooling) for x in np.split(local, np.cumsum(n)[:-1])
+                ]
+                keyframes.append(batch["keyframe"].to_numpy().astype(np.int64))
+                counts.append(n)
+    except (OSError, pa.ArrowInvalid, KeyError) as err:
+        raise SchemaError(f"{path}: cannot read descriptors ({err})") from err
+    dim = dims.pop() if dims else 1
+    count = np.concatenate(counts) if counts else np.zeros(0, np.int64)
+    total = int(count.sum())
+    raw = (
+        np.asarray(np.memmap(raw_path, np.float32, mode="c", shape=(total, dim)))
+        if total
+        else np.zeros((0, dim), np.float32)
+    )
+    return _Session(
+        name=session,
+        meta=meta,
+        dim=dim,
+        keyframes=np.concatenate(keyframes) if keyframes else np.zeros(0, np.int64),
+        counts=count,
+        starts=np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64),
+        global_desc=torch.from_numpy(np.stack(pooled)) if pooled else torch.zeros(0, 1),
+        raw=raw,
+        max_norm=max_norm,
+        norm_dev=norm_dev,
+    )
+
+
+def _check_compatible(a: _Session, b: _Session, work: Path) -> None:
+    if a.meta.model_id != b.meta.model_id and len(a.keyframes) and len(b.keyframes):
+        raise StageError(
+            f"{b.meta.path}: described by model {b.meta.model_id}, but {a.meta.path} by "
+            f"{a.meta.model_id}; run `gmld describe {work}` so all sessions use one model"
+        )
+    if a.dim != b.dim and len(a.keyframes) and len(b.keyframes):
+        raise StageError(
+            f"{b.meta.path}: descriptor length {b.dim} != {a.dim} of {a.meta.path}; "
+            f"run `gmld describe {work}` again"
+        )
+
+
+# --------------------------------------------------------------------------------------------
+# Prefilter
+# --------------------------------------------------------------------------------------------
+
+
+def _allowed(a: _Session, b: _Session, intra: bool, gap: int, ia: torch.Tensor) -> torch.Tensor:
+    """``(len(ia), N_b)`` mask of the b keyframes a pair with rows ``ia`` may use."""
+    if not intra:
+        return torch.ones(len(ia), len(b.keyframes), dtype=torch.bool)
+    ka = torch.from_numpy(a.keyframes)[ia]
+    kb = torch.from_numpy(b.keyframes)
+    return (ka[:, None] - kb[None, :]).abs() >= gap
+
+
+def _top_pairs(
+    a: _Session, b: _Session, cfg: CandidatesConfig, intra: bool, chunk: int = 1024
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    """Positions of the top_k nearest b (global descriptors) of every a keyframe."""
+    out_a, out_b = [], []
+    for lo in range(0, len(a.keyframes), chunk):
+        ia = torch.arange(lo, min(lo + chunk, len(a.keyframes)))
+        dist = torch.cdist(a.global_desc[ia], b.global_desc)
+        dist.masked_fill_(~_allowed(a, b, intra, cfg.min_index_gap, ia), math.inf)
+        k = min(cfg.top_k, dist.shape[1])
+        if k == 0:
+            continue
+        vals, idx = torch.topk(dist, k, dim=1, largest=False)
+        keep = torch.isfinite(vals)
+        out_a.append(ia[:, None].expand_as(idx)[keep].numpy())
+        out_b.append(idx[keep].numpy())
+    if not out_a:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(out_a).astype(np.int64), np.concatenate(out_b).astype(np.int64)
+
+
+def _unique_pairs(
+    ia: NDArray[np.int64], ib: NDArray[np.int64], nb: int
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    code = np.unique(ia * max(nb, 1) + ib)
+    return code // max(nb, 1), code % max(nb, 1)
+
+
+def retrieve_pairs(
+    a: _Session, b: _Session, cfg: CandidatesConfig
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
+    """Keyframe pairs (file positions in a and b) to score, and their global distances.
+
+    Intra-session (``a is b``): pairs ``i < j`` by keyframe index, at least ``min_index_gap``
+    apart. Exhaustive: every such pair, global distance NaN.
+    """
+    intra = a is b
+    na, nb = len(a.keyframes), len(b.keyframes)
+    if na == 0 or nb == 0:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
+    if cfg.prefilter == "exhaustive":
+        ia = np.repeat(np.arange(na, dtype=np.int64), nb)
+        ib = np.tile(np.arange(nb, dtype=np.int64), na)
+        if intra:
+            keep = a.keyframes[ib] - a.keyframes[ia] >= cfg.min_index_gap
+            ia, ib = ia[keep], ib[keep]
+        return ia, ib, np.full(len(ia), np.nan, np.float32)
+    fa, fb = _top_pairs(a, b, cfg, intra)
+    rb, ra = _top_pairs(b, a, cfg, intra)
+    ia, ib = np.concatenate([fa, ra]), np.concatenate([fb, rb])
+    if intra:  # unordered: keyframe_a < keyframe_b
+        swap = a.keyframes[ia] > a.keyframes[ib]
+        ia, ib = np.where(swap, ib, ia), np.where(swap, ia, ib)
+    ia, ib = _unique_pairs(ia, ib, nb)
+    gdist = (a.global_desc[torch.from_numpy(ia)] - b.global_desc[torch.from_numpy(ib)]).norm(dim=1)
+    return ia, ib, gdist.numpy().astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# Exact inter-scan distances
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class _Block:
+    """Keyframes ``lo:hi`` of a session as a padded matmul operand."""
+
+    lo: int
+    hi: int
+    data: torch.Tensor  # (K, n_max, D') matmul operand, zero rows as padding
+    counts: torch.Tensor  # (K,) keypoints
+    max_norm: float  # of the float32 descriptors
+    round_err: float  # max over rows of |rounded - float32|
+    norm_dev: float  # max | |f|^2 - 1 |
+
+
+def _segment_first(seg: torch.Tensor, key: torch.Tensor, k: int) -> torch.Tensor:
+    """Mask of the ``k`` elements with the largest ``key`` within each segment id ``seg``."""
+    order = torch.argsort(key, descending=True, stable=True)
+    order = order[torch.argsort(seg[order], stable=True)]
+    sorted_seg = seg[order]
+    counts = torch.bincount(sorted_seg)
+    start = torch.cumsum(counts, 0) - counts
+    rank = torch.arange(len(order), device=seg.device) - start[sorted_seg]
+    mask = torch.zeros(len(order), dtype=torch.bool, device=seg.device)
+    mask[order[rank < k]] = True
+    return mask
+
+
+def _exact_d2(
+    a: _Session, b: _Session, rows_a: NDArray[np.int64], rows_b: NDArray[np.int64]
+) -> torch.Tensor:
+    """Squared descriptor distances of raw rows ``rows_a[e]`` and ``rows_b[e]``.
+
+    Float32 differences, float64 sums: relative error about 1e-7.
+    """
+    out = torch.empty(len(rows_a), dtype=torch.float64)
+    step = 1 << 14
+    for lo in range(0, len(rows_a), step):
+        fa = torch.from_numpy(a.raw[rows_a[lo : lo + step]])
+        fb = torch.from_numpy(b.raw[rows_b[lo : lo + step]])
+        out[lo : lo + step] = (fa - fb).square().sum(1, dtype=torch.float64)
+    return out
+
+
+def dense_inter_scan_distance(f: NDArray[np.float32], g: NDArray[np.float32], s: int) -> float:
+    """Mean of the ``s`` smallest entries of ``|f_i - g_j|`` (float64, the whole matrix)."""
+    if len(f) == 0 or len(g) == 0:
+        return math.inf
+    fa, gb = torch.from_numpy(np.asarray(f)).double(), torch.from_numpy(np.asarray(g)).double()
+    d2 = fa.square().sum(1)[:, None] + gb.square().sum(1)[None, :] - 2 * fa @ gb.T
+    flat = d2.clamp(min=0).reshape(-1)
+    k = min(s, len(flat))
+    return float(torch.topk(flat, k, largest=False).values.sqrt().mean())
+
+
+class _Scorer:
+    """Exact inter-scan distances of keyframe pairs of two sessions, batched.
+
+    Similarity path (both sessions' descriptors L2-normalised): the score is ``S = f.g`` from a
+    bfloat16 (or float32) batched matmul. General path (e.g. FPFH): ``S = c - |f - g|^2`` from a
+    float32 matmul of augmented vectors ``[2f, -|f|^2, 1] . [g, 1, c - |g|^2]`` with
+    ``c = (max|f| + max|g|)^2``, so that ``S >= 0``. ``P`` is the exact score (``1 - d^2/2``
+    resp. ``c - d^2``, from the float64 distance) and ``|P - S| <= eta`` is a rigorous bound of
+    the rounding error (see ``eta``). Positive floats order like their bit patterns, so the
+    full-matrix reductions run on the integer view of ``S`` (about 10x faster on CPU than float
+    reductions of bfloat16). For a batch of pairs:
+
+    1. ``u`` = s-th largest column maximum: ``s`` entries have ``S >= u``, so the s-th best
+       exact score is ``>= u - eta`` and every entry of the true top ``s`` has ``S >= u - 2 eta``;
+    2. maxima over groups of 16 rows find those entries without a full-matrix ``nonzero``;
+    3. the ``s`` entries with the largest ``S`` are recomputed exactly; ``L`` = their smallest
+       exact ``P`` bounds the s-th best from below, so only entries with ``S >= L - eta`` remain;
+    4. those are recomputed exactly and the ``s`` smallest exact distances averaged.
+
+    Pairs with fewer than ``s`` keypoints in b, a non-positive bound, or too many surviving
+    entries (degenerate descriptors) are computed densely in float64 instead.
+    """
+
+    def __init__(self, a: _Session, b: _Session, cfg: CandidatesConfig) -> None:
+        self.a, self.b, self.cfg = a, b, cfg
+        self.device = torch.device(cfg.device)
+        self.similarity = a.unit and b.unit
+        self.offset = 0.0 if self.similarity else (a.max_norm + b.max_norm) ** 2
+        if self.similarity and cfg.matmul_dtype == "bfloat16":
+            self.dtype, self.key_dtype, self.u_out = torch.bfloat16, torch.int16, _U_BF16
+        else:
+            self.dtype, self.key_dtype, self.u_out = torch.float32, torch.int32, _U_F32
+        self.fallbacks = 0
+        self.block_cap = 16 * cfg.s
+        self._local = threading.local()
+        self._lock = threading.Lock()
+
+    def _buffer(self, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+        """A reused per-thread scratch tensor (fresh large allocations cost page faults)."""
+        buffers: dict[str, torch.Tensor] = self._local.__dict__.setdefault("buffers", {})
+        numel = math.prod(shape)
+        buf = buffers.get(name)
+        if buf is None or buf.numel() < numel:
+            buf = torch.empty(numel, dtype=self.dtype, device=self.device)
+            buffers[name] = buf
+        return buf[:numel].view(shape)
+
+    def block(self, session: _Session, lo: int, hi: int, side: Literal["a", "b"]) -> _Block:
+        """Keyframes ``lo:hi`` of ``session`` as matmul operands (zero rows pad to n_max)."""
+        counts = session.counts[lo:hi]
+        n_max = max(int(counts.max()) if len(counts) else 0, 1)
+        n_max = -(-n_max // _GROUP) * _GROUP
+        dim = session.dim + (0 if self.similarity else 2)
+        data = torch.zeros((hi - lo, n_max, dim), dtype=self.dtype)
+        max_norm = round_err = norm_dev = 0.0
+        for k in range(hi - lo):
+            f = torch.from_numpy(session.rows(lo + k))
+            if not len(f):
+                continue
+            sq = f.square().sum(1)
+            max_norm = max(max_norm, float(sq.max().sqrt()))
+            norm_dev = max(norm_dev, float((sq - 1).abs().max()))
+            one = torch.ones_like(sq)[:, None]
+            if self.similarity:
+                op = f.to(self.dtype)
+                round_err = max(round_err, float((op.float() - f).norm(dim=1).max()))
+            elif side == "a":
+                op = torch.cat([2 * f, -sq[:, None], one], 1)
+            else:
+                op = torch.cat([f, one, self.offset - sq[:, None]], 1)
+            data[k, : len(f)] = op
+        return _Block(
+            lo,
+            hi,
+            data.to(self.device),
+            torch.from_numpy(counts.copy()).to(self.device),
+            max_norm,
+            round_err,
+            norm_dev,
+        )
+
+    def eta(self, ba: _Block, bb: _Block, magnitude: torch.Tensor) -> torch.Tensor:
+        """Per pair bound of ``|P - S|`` for the entries that matter (``|S| <= magnitude``).
+
+        ``c`` bounds everything but the output rounding: input rounding (Cauchy-Schwarz on the
+        rows' actual rounding-error vectors), float32 accumulation (``2 K u`` times the sum of
+        the products' magnitudes) and, on the similarity path, half the deviation of squared
+        norms from 1. The output rounding adds ``u |x|`` with ``|x| <= magnitude + eta + c``, so
+        ``eta = (c (1 + u) + u magnitude) / (1 - 2u)`` suffices; times 1.25 for safety.
+        """
+        ma, mb, ra, rb = ba.max_norm, bb.max_norm, ba.round_err, bb.round_err
+        gamma = 2 * ba.data.shape[2] * _U_F32
+        if self.similarity:
+            inputs = ma * rb + ra * mb + ra * rb
+            accum = gamma * (ma + ra) * (mb + rb)
+            c = inputs + accum + 0.5 * (ba.norm_dev + bb.norm_dev) + 1e-6
+        else:
+            c = 2 * gamma * 2 * self.offset + 1e-12
+        u = self.u_out
+        return 1.25 * (c * (1 + u) + u * magnitude) / (1 - 2 * u)
+
+    def _key_floor(self, value: torch.Tensor) -> torch.Tensor:
+        """Integer key of the largest representable score ``<= value`` (``value > 0``)."""
+        rounded = value.to(self.dtype)
+        key = rounded.view(self.key_dtype).clone()
+        return torch.where(rounded.double() > value, key - 1, key)
+
+    def _value(self, key: torch.Tensor) -> torch.Tensor:
+        return key.contiguous().view(self.dtype).double()
+
+    def score(
+        self,
+        ia: NDArray[np.int64],
+        ib: NDArray[np.int64],
+        progress: Callable[[int], None] | None = None,
+    ) -> NDArray[np.float32]:
+        """Inter-scan distances of the pairs at file positions ``(ia[p], ib[p])``."""
+        out = np.full(len(ia), np.inf, np.float32)
+        if not len(ia):
+            return out
+        precision = torch.get_float32_matmul_precision()
+        torch.set_float32_matmul_precision("highest")  # no silent bf16/tf32 in float32 matmuls
+        try:
+            self._score_into(out, ia, ib, progress)
+        finally:
+            torch.set_float32_matmul_precision(precision)
+        return out
+
+    def _score_into(
+        self,
+        out: NDArray[np.float32],
+        ia: NDArray[np.int64],
+        ib: NDArray[np.int64],
+        progress: Callable[[int], None] | None,
+    ) -> None:
+        kblock = self.cfg.block_keyframes
+        ga, gb = ia // kblock, ib // kblock
+        # serpentine order over b-blocks so consecutive a-blocks share the b-block in memory
+        gb_order = np.where(ga % 2 == 0, gb, -gb)
+        # within a block pair, similar keypoint counts share a batch (it pads to its largest)
+        count_a, count_b = self.a.counts[ia], self.b.counts[ib]
+        order = np.lexsort((ib, ia, count_b, count_a // 64, gb_order, ga))
+        done = 0
+        cache: dict[tuple[str, int], _Block] = {}
+        streams = self.cfg.threads or torch.get_num_threads()
+        threads = torch.get_num_threads()
+        # CPU: parallel single-threaded batches (no barrier waits when a core is busy elsewhere)
+        if self.device.type == "cpu" and streams > 1:
+            torch.set_num_threads(1)
+        try:
+            with ThreadPoolExecutor(max_workers=streams) as pool:
+                for group in _runs(ga[order] * (int(gb.max()) + 1) + gb[order]):
+                    sel = order[group]
+                    ba = self._cached(cache, "a", int(ga[sel[0]]))
+                    bb = self._cached(cache, "b", int(gb[sel[0]]))
+                    parts = [
+                        sel[lo : lo + self.cfg.batch_pairs]
+                        for lo in range(0, len(sel), self.cfg.batch_pairs)
+                    ]
+                    jobs = [
+                        pool.submit(self._batch, ba, bb, ia[part] - ba.lo, ib[part] - bb.lo)
+                        for part in parts
+                    ]
+                    for part, job in zip(parts, jobs, strict=True):
+                        out[part] = job.result()
+                        done += len(part)
+                        if progress is not None:
+                            progress(done)
+        finally:
+            torch.set_num_threads(threads)
+
+    def _cached(
+        self, cache: dict[tuple[str, int], _Block], side: Literal["a", "b"], blk: int
+    ) -> _Block:
+        key = (side, blk)
+        if key not in cache:
+            for old in [k for k in cache if k[0] == side]:
+                del cache[old]
+            session = self.a if side == "a" else self.b
+            lo = blk * self.cfg.block_keyframes
+            hi = min(lo + self.cfg.block_keyframes, len(session.keyframes))
+            cache[key] = self.block(session, lo, hi, side)
+        return cache[key]
+
+    def _batch(
+        self, ba: _Block, bb: _Block, ka: NDArray[np.int64], kb: NDArray[np.int64]
+    ) -> NDArray[np.float32]:
+        s = self.cfg.s
+        n_pairs = len(ka)
+        ka_t = torch.from_numpy(ka).to(self.device)
+        kb_t = torch.from_numpy(kb).to(self.device)
+        na, nb = ba.counts[ka_t].cpu(), bb.counts[kb_t].cpu()
+        na_max = max(-(-int(na.max()) // _GROUP) * _GROUP, _GROUP)
+        nb_max = max(-(-int(nb.max()) // _GROUP) * _GROUP, _GROUP)
+        op_a = self._buffer("a", (n_pairs, na_max, ba.data.shape[2]))
+        op_b = self._buffer("b", (n_pairs, nb_max, bb.data.shape[2]))
+        torch.index_select(ba.data[:, :na_max], 0, ka_t, out=op_a)
+        torch.index_select(bb.data[:, :nb_max], 0, kb_t, out=op_b)
+        # zero padding rows/columns score 0: below every threshold used (all are > 0), so they
+        # never enter the top s, like +inf distances
+        sim = self._buffer("sim", (n_pairs, na_max, nb_max))
+        torch.bmm(op_a, op_b.transpose(1, 2), out=sim)
+        n_grp = na_max // _GROUP
+        keys = sim.view(self.key_dtype).view(n_pairs, n_grp, _GROUP, nb_max)
+        gmax = keys.amax(dim=2)  # (P, n_grp, nb_max): maxima over groups of 16 rows
+        cmax = gmax.amax(dim=1)  # (P, nb_max): column maxima
+        u = self._value(torch.topk(cmax, min(s, nb_max), dim=1).values[:, -1]).cpu()
+        peak = self._value(cmax.amax(dim=1)).cpu()
+        eta = self.eta(ba, bb, torch.maximum(peak.abs(), u.abs()).nan_to_num(posinf=0.0))
+        thr = u - 2 * eta
+        dense = (nb < s) | (na == 0) | ~(thr > 0) | ~torch.isfinite(thr)
+        thr_key = self._key_floor(torch.where(dense, 1.0, thr).to(self.device))
+        # columns, then groups of 16 rows, that hold an entry >= thr
+        cols = (cmax >= thr_key[:, None]).nonzero()
+        cols = cols[~dense.to(self.device)[cols[:, 0]]]
+        col_p, col_j = cols[:, 0], cols[:, 1]
+        hit = (gmax[col_p, :, col_j] >= thr_key[col_p][:, None]).nonzero()
+        p_i, grp, col = col_p[hit[:, 0]], hit[:, 1], col_j[hit[:, 0]]
+        over = torch.bincount(p_i, minlength=n_pairs).cpu() > self.block_cap
+        if bool(over.any()):
+            dense |= over
+            keep = ~over.to(self.device)[p_i]
+            p_i, grp, col = p_i[keep], grp[keep], col[keep]
+        result = torch.full((n_pairs,), math.inf, dtype=torch.float64)
+        if len(p_i):
+            sparse = self._sparse(ba, bb, ka, kb, sim, (p_i, grp, col), thr_key, eta)
+            result[~dense] = sparse[~dense]
+        for p in torch.nonzero(dense).reshape(-1).tolist():
+            with self._lock:
+                self.fallbacks += 1
+            result[p] = dense_inter_scan_distance(
+                self.a.rows(ba.lo + int(ka[p])), self.b.rows(bb.lo + int(kb[p])), s
+            )
+        return result.numpy().astype(np.float32)
+
+    def _sparse(
+        self,
+        ba: _Block,
+        bb: _Block,
+        ka: NDArray[np.int64],
+        kb: NDArray[np.int64],
+        sim: torch.Tensor,
+        hits: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
+        thr_key: torch.Tensor,
+        eta: torch.Tensor,
+    ) -> torch.Tensor:
+        s = self.cfg.s
+        n_pairs, na_max, nb_max = sim.shape
+        p_i, grp, col = hits
+        rows = grp[:, None] * _GROUP + torch.arange(_GROUP, device=sim.device)[None, :]
+        flat = (p_i[:, None] * na_max + rows) * nb_max + col[:, None]
+        vals = sim.reshape(-1)[flat]  # (hits, _GROUP)
+        ent = (vals.view(self.key_dtype) >= thr_key[p_i][:, None]).nonzero()
+        e_hit, e_r = ent[:, 0], ent[:, 1]
+        pair = p_i[e_hit].cpu()
+        row_e = rows[e_hit, e_r].cpu()
+        col_e = col[e_hit].cpu()
+        approx = vals[e_hit, e_r].double().cpu()
+        base_a = torch.from_numpy(self.a.starts[ba.lo + ka])
+        base_b = torch.from_numpy(self.b.starts[bb.lo + kb])
+        rows_a = (base_a[pair] + row_e).numpy()
+        rows_b = (base_b[pair] + col_e).numpy()
+        # stage 1: the s best by the approximate score, exactly
+        first = _segment_first(pair, approx, s)
+        d2 = torch.full((len(pair),), math.nan, dtype=torch.float64)
+        sel = first.numpy()
+        d2[first] = _exact_d2(self.a, self.b, rows_a[sel], rows_b[sel])
+        low = torch.full((n_pairs,), math.inf, dtype=torch.float64)
+        low.scatter_reduce_(0, pair[first], self._score_of(d2[first]), reduce="amin")
+        # stage 2: whatever can still beat the s-th best
+        rest = ~first & (approx >= low[pair] - eta[pair])
+        sel = rest.numpy()
+        d2[rest] = _exact_d2(self.a, self.b, rows_a[sel], rows_b[sel])
+        known = first | rest
+        pair_k, d2_k = pair[known], d2[known].clamp(min=0)
+        top = _segment_first(pair_k, -d2_k, s)
+        sums = torch.zeros(n_pairs, dtype=torch.float64)
+        sums.scatter_add_(0, pair_k[top], d2_k[top].sqrt())
+        cnt = torch.bincount(pair_k[top], minlength=n_pairs).double()
+        return sums / cnt.clamp(min=1)
+
+    def _score_of(self, d2: torch.Tensor) -> torch.Tensor:
+        return 1 - d2 / 2 if self.similarity else self.offset - d2
+
+
+def _runs(codes: NDArray[np.int64]) -> Iterator[slice]:
+    """Slices of equal consecutive values."""
+    if not len(codes):
+        return
+    cuts = np.flatnonzero(np.diff(codes)) + 1
+    bounds = [0, *cuts.tolist(), len(codes)]
+    for lo, hi in itertools.pairwise(bounds):
+        yield slice(lo, hi)
+
+
+# --------------------------------------------------------------------------------------------
+# Selection, tables, cache
+# --------------------------------------------------------------------------------------------
+
+
+def select_candidates(
+    node_a: NDArray[np.int64],
+    node_b: NDArray[np.int64],
+    distance: NDArray[np.floating],
+    threshold: float,
+) -> NDArray[np.bool_]:
+    """The selection rule: below ``threshold`` and the minimum of one of its keyframes.
+
+    ``node_a``/``node_b`` identify each pair's keyframes; a keyframe's pairs are all rows that
+    contain it (on either side: for intra-session pairs the same keyframe can be a or b). A pair
+    is selected when its distance is below the threshold and it is the (tied) smallest among the
+    pairs of keyframe a, or among those of keyframe b: each keyframe of session_a keeps its best
+    b, each keyframe of session_b its best a.
+    """
+    d = np.asarray(distance, np.float64)
+    if not len(d):
+        return np.zeros(0, bool)
+    n_nodes = int(max(node_a.max(), node_b.max())) + 1
+    best = np.full(n_nodes, np.inf)
+    np.minimum.at(best, node_a, d)
+    np.minimum.at(best, node_b, d)
+    return np.asarray((d < threshold) & ((d <= best[node_a]) | (d <= best[node_b])), bool)
+
+
+def _nodes(
+    keyframe_a: NDArray[np.int64], keyframe_b: NDArray[np.int64], intra: bool
+) -> tuple[NDArray[np.int64], NDArray[np.int64]]:
+    both = np.concatenate([keyframe_a, keyframe_b])
+    if not intra:
+        both = np.concatenate([keyframe_a * 2, keyframe_b * 2 + 1])
+    _, inverse = np.unique(both, return_inverse=True)
+    inverse = inverse.astype(np.int64)
+    return inverse[: len(keyframe_a)], inverse[len(keyframe_a) :]
+
+
+def _selected_column(table: pa.Table, threshold: float) -> NDArray[np.bool_]:
+    ka = table["keyframe_a"].to_numpy().astype(np.int64)
+    kb = table["keyframe_b"].to_numpy().astype(np.int64)
+    intra = table.num_rows > 0 and table["session_a"][0] == table["session_b"][0]
+    node_a, node_b = _nodes(ka, kb, bool(intra))
+    return select_candidates(
+        node_a, node_b, table["inter_scan_distance"].to_numpy(zero_copy_only=False), threshold
+    )
+
+
+def _pair_key(meta_a: _Meta, meta_b: _Meta, cfg: CandidatesConfig) -> str:
+    text = json.dumps(
+        {
+            "version": STAGE_VERSION,
+            "a": meta_a.fingerprint(),
+            "b": meta_b.fingerprint(),
+            "cfg": cfg.model_dump(include=_KEY_FIELDS),
+        },
+        sort_keys=True,
+    )
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _write(table: pa.Table, path: Path, key: str, threshold: float) -> None:
+    table = check_table("candidates", table)
+    meta = dict(table.schema.metadata or {})
+    meta[KEY_META] = key.encode()
+    meta[THRESHOLD_META] = repr(float(threshold)).encode()
+    table = table.replace_schema_metadata(meta)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, **writer_options("candidates"))
+
+
+def _stored(path: Path) -> tuple[str, float] | None:
+    """``(key, threshold)`` of an existing candidates file, None when absent or unreadable."""
+    if not path.is_file():
+        return None
+    try:
+        meta = pq.read_schema(path).metadata or {}
+    except (OSError, pa.ArrowInvalid):
+        return None
+    if KEY_META not in meta or THRESHOLD_META not in meta:
+        return None
+    return meta[KEY_META].decode(), float(meta[THRESHOLD_META].decode())
+
+
+def _pair_table(
+    a: _Session,
+    b: _Session,
+    cfg: CandidatesConfig,
+    progress: Progress | None = None,
+) -> pa.Table:
+    label = f"{a.name}__{b.name}"
+    ia, ib, gdist = retrieve_pairs(a, b, cfg)
+    scorer = _Scorer(a, b, cfg)
+    report = None if progress is None else (lambda done: progress(label, done, len(ia)))
+    if progress is not None:
+        progress(label, 0, len(ia))
+    dist = scorer.score(ia, ib, report)
+    ka, kb = a.keyframes[ia], b.keyframes[ib]
+    order = np.lexsort((kb, ka))
+    ka, kb, gdist, dist = ka[order], kb[order], gdist[order], dist[order]
+    node_a, node_b = _nodes(ka, kb, a is b)
+    selected = select_candidates(node_a, node_b, dist, cfg.threshold)
+    n = len(ka)
+    table = pa.table(
+        {
+            "session_a": pa.array([a.name] * n, pa.string()),
+            "keyframe_a": pa.array(ka.astype(np.int32)),
+            "session_b": pa.array([b.name] * n, pa.string()),
+            "keyframe_b": pa.array(kb.astype(np.int32)),
+            "method": pa.array([cfg.method] * n, pa.string()),
+            "model_id": pa.array([a.meta.model_id or b.meta.model_id] * n, pa.string()),
+            "global_distance": pa.array(gdist.astype(np.float32)),
+            "inter_scan_distance": pa.array(dist.astype(np.float32)),
+            "selected": pa.array(selected),
+        }
+    )
+    return check_table("candidates", table)
+
+
+@dataclass
+class _Loaded:
+    """Sessions streamed in one run (their raw files live in ``tmp``)."""
+
+    work: Path
+    cfg: CandidatesConfig
+    tmp: Path
+    sessions: dict[str, _Session] = field(default_factory=dict)
+
+    def get(self, name: str, meta: _Meta) -> _Session:
+        if name not in self.sessions:
+            self.sessions[name] = _load_session(self.work, name, self.cfg, self.tmp, meta)
+        return self.sessions[name]
+
+    def drop(self, keep: Iterable[str]) -> None:
+        keep = set(keep)
+        for name in [n for n in self.sessions if n not in keep]:
+            session = self.sessions.pop(name)
+            del session
+            (self.tmp / f"{name}.f32").unlink(missing_ok=True)
+
+
+def _temp_dir(work: Path) -> tempfile.TemporaryDirectory[str]:
+    root = work / "candidates"
+    root.mkdir(parents=True, exist_ok=True)
+    return tempfile.TemporaryDirectory(prefix=".tmp-", dir=root)
+
+
+def candidates_for_pair(
+    work: Path,
+    session_a: str,
+    session_b: str,
+    cfg: CandidatesConfig | None = None,
+    progress: Progress | None = None,
+) -> pa.Table:
+    """The candidates table of one session pair (computed, not cached; sessions get sorted).
+
+    ``session_a == session_b`` scores intra-session pairs.
+    """
+    cfg = cfg or CandidatesConfig()
+    session_a, session_b = sorted((session_a, session_b))
+    meta_a = _read_meta(work, session_a, cfg.method)
+    meta_b = meta_a if session_a == session_b else _read_meta(work, session_b, cfg.method)
+    with _temp_dir(work) as tmp:
+        loaded = _Loaded(work, cfg, Path(tmp))
+        a = loaded.get(session_a, meta_a)
+        b = loaded.get(session_b, meta_b)
+        _check_compatible(a, b, work)
+        table = _pair_table(a, b, cfg, progress)
+        loaded.sessions.clear()
+    return table
+
+
+def prefilter_pairs(
+    work: Path, session_a: str, session_b: str, cfg: CandidatesConfig | None = None
+) -> tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float32]]:
+    """The keyframe pairs the prefilter retrieves, without scoring them.
+
+    Returns keyframe ids of session_a and session_b (sorted names) and the global distances.
+    """
+    cfg = cfg or CandidatesConfig()
+    session_a, session_b = sorted((session_a, session_b))
+    with _temp_dir(work) as tmp:
+        loaded = _Loaded(work, cfg, Path(tmp))
+        a = loaded.get(session_a, _read_meta(work, session_a, cfg.method))
+        b = loaded.get(session_b, _read_meta(work, session_b, cfg.method))
+        ia, ib, gdist = retrieve_pairs(a, b, cfg)
+        result = a.keyframes[ia], b.keyframes[ib], gdist
+        loaded.sessions.clear()
+    return result
+
+
+def session_pairs(sessions: Iterable[str], intra_session: bool) -> list[tuple[str, str]]:
+    """Unordered session pairs (sorted), plus ``(s, s)`` when ``intra_session``."""
+    names = sorted(set(sessions))
+    pairs = [(a, b) for i, a in enumerate(names) for b in names[i + 1 :]]
+    if intra_session:
+        pairs += [(a, a) for a in names]
+    return sorted(pairs)
+
+
+def run_candidates(
+    work: Path,
+    sessions: Iterable[str],
+    cfg: CandidatesConfig | None = None,
+    progress: Progress | None = None,
+) -> CandidatesSummary:
+    """Write ``WORK/candidates/<a>__<b>-<method>.parquet`` for every session pair.
+
+    A file whose key (descriptor model ids, keyframe ids and keypoint counts of both sessions,
+    distance-relevant config) matches is reused; when only the threshold changed, its
+    ``selected`` column is recomputed from the stored distances.
+    """
+    cfg = cfg or CandidatesConfig()
+    t_start = time.perf_counter()
+    names = sorted(set(sessions))
+    metas = {name: _read_meta(work, name, cfg.method) for name in names}
+    pairs = session_pairs(names, cfg.intra_session)
+    results: list[PairSummary] = []
+    todo: list[tuple[str, str, Path, str]] = []
+    for a, b in pairs:
+        t0 = time.perf_counter()
+        path = candidates_path(work, a, b, cfg.method)
+        key = _pair_key(metas[a], metas[b], cfg)
+        stored = _stored(path)
+        if stored is not None and stored[0] == key:
+            table = read_table("candidates", path)
+            status: Literal["reused", "reselected"] = "reused"
+            if stored[1] != cfg.threshold:
+                table = table.set_column(
+                    table.schema.get_field_index("selected"),
+                    "selected",
+                    pa.array(_selected_column(table, cfg.threshold)),
+                )
+                _write(table, path, key, cfg.threshold)
+                status = "reselected"
+            selected = int(np.count_nonzero(table["selected"].to_numpy(zero_copy_only=False)))
+            results.append(
+                PairSummary(a, b, path, table.num_rows, selected, status, time.perf_counter() - t0)
+            )
+        else:
+            todo.append((a, b, path, key))
+    if todo:
+        with _temp_dir(work) as tmp:
+            loaded = _Loaded(work, cfg, Path(tmp))
+            for i, (a, b, path, key) in enumerate(todo):
+                t0 = time.perf_counter()
+                loaded.drop({x for pair in todo[i:] for x in pair[:2]})
+                sa, sb = loaded.get(a, metas[a]), loaded.get(b, metas[b])
+                _check_compatible(sa, sb, work)
+                table = _pair_table(sa, sb, cfg, progress)
+                _write(table, path, key, cfg.threshold)
+                selected = int(np.count_nonzero(table["selected"].to_numpy(zero_copy_only=False)))
+                results.append(
+                    PairSummary(
+                        a, b, path, table.num_rows, selected, "computed", time.perf_counter() - t0
+                    )
+                )
+            loaded.sessions.clear()
+    results.sort(key=lambda r: (r.session_a, r.session_b))
+    return CandidatesSummary(tuple(results), time.perf_counter() - t_start)
+
+
+def read_candidates(
+    work: Path, sessions: Iterable[str], method: str = "gmld", *, intra_session: bool = False
+) -> pa.Table:
+    """The selected rows of every session pair's candidates file, concatenated."""
+    tables = []
+    for a, b in session_pairs(sessions, intra_session):
+        path = candidates_path(work, a, b, method)
+        if not path.is_file():
+            raise StageError(
+                f"{path}: no candidates for sessions {a} and {b}; run the candidates stage "
+                f"(`gmld merge {work}`)"
+            )
+        table = read_table("candidates", path)
+        tables.append(table.filter(table["selected"]))
+    if not tables:
+        return check_table("candidates", pa.Table.from_pylist([], schema=_schema()))
+    return pa.concat_tables(tables).replace_schema_metadata(None).cast(_schema())
+
+
+def _schema() -> pa.Schema:
+    from gmld_logs.tables import table_schema
+
+    return table_schema("candidates")

@@ -1,0 +1,45 @@
+"""Configuration of ``gmld merge`` (``pipelines/merge.yaml``): one section per stage."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Literal
+
+from pydantic import BaseModel, ConfigDict, Field
+
+from gmld_logs.ingest.options import IngestOptions
+from gmld_logs.stages.candidates import CandidatesConfig
+from gmld_logs.stages.optimize import OptimizeConfig
+from gmld_logs.stages.verify import VerifyConfig
+
+
+class DescribeConfig(BaseModel):
+    """Which descriptors the merge uses."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    method: Literal["gmld", "fpfh"] = Field("gmld", description="Learned model or FPFH.")
+    model: Path | None = Field(None, description="Weights file (default: the shipped weights).")
+    device: str = Field("cpu", description="cpu or cuda.")
+
+
+class OutputConfig(BaseModel):
+    """What goes into OUT besides the tables."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    map_voxel: float = Field(0.5, gt=0, description="Voxel of the merged map cloud (m).")
+    with_inputs: bool = Field(False, description="Copy the input channels into merged.mcap.")
+
+
+class MergeConfig(BaseModel):
+    """Every stage's options; each section may be left out for its defaults."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    ingest: IngestOptions = Field(default_factory=IngestOptions)
+    describe: DescribeConfig = Field(default_factory=DescribeConfig)
+    candidates: CandidatesConfig = Field(default_factory=CandidatesConfig)
+    verify: VerifyConfig = Field(default_factory=VerifyConfig)
+    optimize: OptimizeConfig = Field(default_factory=OptimizeConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)

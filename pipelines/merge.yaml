@@ -1,0 +1,79 @@
+# `gmld merge LOG... -o OUT --config pipelines/merge.yaml`: every stage's options, with their
+# defaults (written by tools/gen_merge_config.py). A section or key left out keeps its
+# default; flags given on the command line win.
+merge:
+  ingest:
+    points_topic: null  # PointCloud2 topic (default: auto).
+    pose_topic: null  # Pose topic (default: auto).
+    pose_frame: null  # Frame whose pose the pose topic gives (default: Odometry's child_frame_id; for PoseStamped/Path the sensor's).
+    sensor_frame: null  # Sensor frame name for clouds published in the odometry frame (default: the pose frame, else 'sensor').
+    pose_tolerance_s: 0.1  # A cloud without an exactly stamped pose is interpolated between the bracketing poses when both lie within this many seconds of its stamp.
+    keyframe_distance: null  # Select keyframes from raw scans: a new one after moving this far (m).
+    keyframe_angle: null  # ... or after turning this much (deg).
+    pose_graph: null  # g2o file with the session's pose graph.
+    sigma_translation: 0.05  # Default odometry edge sigma (m) when poses carry no covariance.
+    sigma_rotation_deg: 0.5  # Default odometry edge sigma (deg) when poses carry no covariance.
+    batch_keyframes: 32  # Keyframes per Parquet row group.
+  describe:
+    method: gmld  # Learned model or FPFH.
+    model: null  # Weights file (default: the shipped weights).
+    device: cpu  # cpu or cuda.
+  candidates:
+    method: gmld  # Descriptor method (gmld or fpfh).
+    s: 256  # Smallest descriptor distances averaged.
+    threshold: 0.5  # Inter-scan distance below which a pair can be a candidate.
+    prefilter: global  # global: top_k by pooled descriptors; exhaustive: every pair.
+    pooling: gem  # Global descriptor: mean, gem (sign-split GeM p=3) or mean_max.
+    top_k: 10  # Keyframes retrieved per keyframe and direction.
+    intra_session: false  # Also pairs within each session.
+    min_index_gap: 50  # Intra-session pairs: keyframe indices at least this far apart.
+    batch_pairs: 8  # Keyframe pairs per batched matmul.
+    block_keyframes: 256  # Keyframes per session held in memory at once (bfloat16).
+    matmul_dtype: bfloat16  # Similarity matmul precision (results are exact either way).
+    device: cpu  # torch device of the matmuls (cpu or cuda).
+    threads: null  # Batches scored in parallel, each single-threaded on CPU (default: torch's thread count).
+  verify:
+    s: 256  # Keypoint correspondences: the s best descriptor pairs.
+    correspondence_filter: clique  # clique: max clique of length-consistent pairs; none: plain SVD.
+    consistency_tau: 1.0  # Length consistency tolerance |d_a - d_b| (m).
+    clique_exact_limit: 100  # Max clique: exact search up to this many vertices after pruning.
+    min_correspondences: 6  # Fewer consistent correspondences: rejected (svd).
+    voxel: 0.3  # GICP downsampling voxel (m).
+    covariance_neighbors: 20  # Neighbours per point covariance.
+    max_correspondence_distance: 1.0  # GICP (m).
+    max_iterations: 30  # GICP iterations.
+    num_threads: 1  # small_gicp threads.
+    max_distance: 5.0  # Farthest keyframes a loop closure may join (m, from the registration): the evaluation's revisit radius.
+    min_inlier_ratio: 0.6  # Share of source points with a GICP match (calibrate).
+    max_gicp_error: 0.35  # GICP error (0.5 r^T M r) per inlier (calibrate).
+    pcm: true  # Run pairwise consistency maximisation.
+    pcm_sigma_t: 0.02  # Odometry translation std per metre.
+    pcm_sigma_r_deg: 0.02  # Odometry rotation std per metre (deg).
+    pcm_floor_t: 0.2  # Std of every loop closure (m).
+    pcm_floor_r_deg: 0.5  # Std of every loop closure (deg).
+    pcm_use_gicp_covariance: true  # Add each loop closure's inverse GICP information to its floor.
+    pcm_quantile: 0.99  # Chi-square quantile (6 dof).
+    pcm_min_clique: 1  # Accept nothing from a pair whose consistent set is smaller.
+  optimize:
+    reference_session: null  # Session whose odometry frame becomes the map frame; null = the session in most loop closures (ties and no loop closures: the first session given).
+    prior_sigma: 0.0001  # Sigma (m and rad) of the prior on the reference's first keyframe.
+    loop_kernel: huber  # Robust kernel on loop-closure factors.
+    loop_kernel_width: 3.0  # Kernel width in whitened units (sigmas).
+    scan_matching: true  # Add GICP scan-matching cost factors.
+    scan_rounds: 2  # Overlap search + optimisation rounds with scan-matching factors.
+    scan_overlap_min: 0.2  # Keyframe pairs overlapping at least this share.
+    n_k: 5  # Best-overlapping partners kept per keyframe.
+    scan_scale: 0.01  # Scale of the GICP cost (H, b, error).
+    scan_voxel: 0.5  # Voxel of the scan-matching clouds (m).
+    scan_covariance_neighbors: 20  # Neighbours per covariance.
+    max_correspondence_distance: 1.0  # GICP correspondences at most this far (m).
+    overlap_voxel: 1.0  # Voxel of the overlap clouds (m; used when above scan_voxel).
+    overlap_distance: 1.0  # A point overlaps when the other cloud has a point this close (m); about overlap_voxel, since both clouds are sampled on that grid.
+    overlap_radius: 30.0  # Overlap is computed for keyframes at most this far apart (m).
+    overlap_candidates: 20  # Nearest other-session keyframes per keyframe whose overlap is computed.
+    lm_max_iterations: 100  # Levenberg-Marquardt iterations.
+    lm_relative_tolerance: 1.0e-05  # LM relative error decrease.
+    num_threads: 1  # Threads for kd-tree searches (OpenMP; >1 pays off on idle cores only).
+  output:
+    map_voxel: 0.5  # Voxel of the merged map cloud (m).
+    with_inputs: false  # Copy the input channels into merged.mcap.
