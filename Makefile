@@ -26,12 +26,8 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check gmld_logs tests tools
 	$(VENV)/bin/mypy
 
-SHARED ?= ../shared/data
 demo: $(STAMP)
-	@echo "The full demo (simulate, merge, evaluate) arrives with gmld merge; today: ingest of the BALM sessions."
-	@test -d $(SHARED)/balm_realworld || (echo "$(SHARED)/balm_realworld not found: nothing to ingest yet"; exit 1)
-	$(VENV)/bin/gmld inspect $(SHARED)/balm_realworld/session_a.mcap $(SHARED)/balm_realworld/session_b
-	$(VENV)/bin/gmld ingest $(SHARED)/balm_realworld/session_a.mcap $(SHARED)/balm_realworld/session_b -o gmld-demo/work
+	$(VENV)/bin/gmld demo -o gmld-demo
 
 clean:
 	rm -rf $(VENV) .pytest_cache .mypy_cache .ruff_cache

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import typer
 from rich.console import Console
@@ -73,6 +73,13 @@ def evaluate(
             method=method,
             progress=report,
         )
+    print_eval_summary(console, summary, out)
+    console.print(f"wrote {out / 'eval'} ({summary.seconds:.1f} s)", markup=False)
+    return 0
+
+
+def print_eval_summary(console: Console, summary: Any, out: Path) -> None:
+    """The run-wide figures of an evaluation and its notes."""
     table = Table(title=f"gmld eval {out}")
     table.add_column("metric")
     table.add_column("value", justify="right")
@@ -81,5 +88,3 @@ def evaluate(
     console.print(table)
     for note in summary.notes:
         console.print(f"note: {note}", markup=False)
-    console.print(f"wrote {out / 'eval'} ({summary.seconds:.1f} s)", markup=False)
-    return 0

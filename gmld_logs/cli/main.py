@@ -16,6 +16,7 @@ except ImportError:  # pragma: no cover - older typer on click itself
     from click.exceptions import ClickException  # type: ignore[assignment]
 
 from gmld_logs.cli import (
+    demo_cmd,
     eval_cmd,
     ingest_cmd,
     inspect_cmd,
@@ -39,6 +40,7 @@ app.command("train")(model_cmd.train)
 app.command("describe")(model_cmd.describe)
 app.command("merge")(merge_cmd.merge)
 app.command("eval")(eval_cmd.evaluate)
+app.command("demo")(demo_cmd.demo)
 
 INTERNAL_ERROR = 70
 

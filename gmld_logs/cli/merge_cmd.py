@@ -79,6 +79,12 @@ def merge(
             bar.update(tasks[stage], completed=done, total=total)
 
         summary = run_merge(logs, out, cfg, progress=report)
+    print_merge_summary(console, summary, out)
+    return 0
+
+
+def print_merge_summary(console: Console, summary: Any, out: Path) -> None:
+    """Sessions and whether they are connected, loop-closure fates, time per stage."""
     table = Table(box=box.SIMPLE, title=f"gmld merge -> {out}")
     table.add_column("session")
     table.add_column("keyframes", justify="right")
@@ -99,4 +105,3 @@ def merge(
         + ", ".join(f"{k} {v:.1f} s" for k, v in summary.seconds.items())
         + f" (total {sum(summary.seconds.values()):.1f} s)"
     )
-    return 0

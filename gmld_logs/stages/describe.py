@@ -1,7 +1,8 @@
 """The describe stage: keypoints and local descriptors for every keyframe of a work directory.
 
 Reads ``WORK/keyframes/<session>.parquet``, writes ``WORK/descriptors/<session>-<method>.parquet``.
-A keyframe already described by the same model (``model_id``) is kept, not recomputed.
+A keyframe already described by the same model (``model_id``) is kept, not recomputed; a row is
+kept only for the same keyframe index and cloud stamp (a re-ingested log may renumber them).
 """
 
 from __future__ import annotations
@@ -107,8 +108,9 @@ def describe_session(
                 batch["points"],
                 strict=True,
             ):
-                if keyframe in previous:
-                    writer.write(previous[keyframe])
+                kept = previous.get(keyframe)
+                if kept is not None and kept["stamp_ns"][0].as_py() == stamp:
+                    writer.write(kept)
                 else:
                     points = np.asarray(pts.values.flatten().to_numpy(), np.float32).reshape(-1, 3)
                     writer.write(

@@ -105,6 +105,22 @@ def loop_segments(
     return segments, drawable
 
 
+def _frame_on_trajectories(
+    ax: Any, sessions: Sequence[SessionTrack], pts: NDArray[np.floating[Any]], margin: float = 30.0
+) -> None:
+    """Limit the view to the trajectories plus ``margin`` metres and the bulk (1-99 %) of the
+    map, so that a few far returns do not shrink the picture."""
+    xy = [np.asarray(s.T_map_sensor)[:, :2, 3] for s in sessions if len(s.T_map_sensor)]
+    if len(pts) > 100:
+        xy.append(np.percentile(np.asarray(pts)[:, :2], [1, 99], axis=0))
+    if not xy:
+        return
+    every = np.concatenate(xy)
+    lo, hi = every.min(axis=0) - margin, every.max(axis=0) + margin
+    ax.set_xlim(lo[0], hi[0])
+    ax.set_ylim(lo[1], hi[1])
+
+
 def _subsample(points_xy: NDArray[np.floating[Any]], limit: int) -> NDArray[np.floating[Any]]:
     pts = np.asarray(points_xy).reshape(-1, 2)
     if len(pts) <= limit:
@@ -170,6 +186,7 @@ def plot_report(
         xs = np.stack([seg[:, 0, 0], seg[:, 1, 0], np.full(len(seg), np.nan)], 1).reshape(-1)
         ys = np.stack([seg[:, 0, 1], seg[:, 1, 1], np.full(len(seg), np.nan)], 1).reshape(-1)
         ax.plot(xs, ys, color=LOOP_COLOR, linewidth=0.8, label=f"{len(seg)} loop closures")
+    _frame_on_trajectories(ax, sessions, pts)
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x in map [m]")
     ax.set_ylabel("y in map [m]")
