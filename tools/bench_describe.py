@@ -1,8 +1,11 @@
 """Speed and peak memory of `describe` on 0.3 m-voxelised HDL-64E keyframes (simulated).
 
 Usage: .venv/bin/python tools/bench_describe.py [--model PATH] [--threads 2] [--device cpu]
-Prints per-keyframe time (median of the runs after one warm-up), points, keypoints and the
-process's peak resident memory.
+    [--keyframes 8] [--repeat 1] [--embedding lookup|exact] [--profile 0]
+Prints per-keyframe time (median of the runs after one warm-up; ``--repeat`` passes over the
+keyframes), points, keypoints and the process's peak resident memory. ``--embedding exact`` runs
+the transformer's exact geometric embedding instead of its lookup tables (for comparisons);
+``--profile N`` then prints the N most expensive torch operators of one more keyframe.
 """
 
 from __future__ import annotations
@@ -28,6 +31,9 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--keyframes", type=int, default=8)
+    parser.add_argument("--repeat", type=int, default=1, help="Passes over the keyframes.")
+    parser.add_argument("--embedding", choices=["lookup", "exact"], default="lookup")
+    parser.add_argument("--profile", type=int, default=0, help="Top operators to print.")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
@@ -46,16 +52,18 @@ def main() -> None:
         kf = pl.read_parquet(Path(tmp) / "work" / "keyframes" / "session_0.parquet")
     clouds = [np.asarray(p, np.float32) for p in kf["points"].to_list()]
     describer = GmldDescriber(args.model, args.device)
+    describer.model.transformer.embedding.lookup_table = args.embedding == "lookup"
     describer.describe(clouds[0])  # warm-up
     times, keypoints, voxelised = [], [], []
-    for cloud in clouds[1:]:
-        t0 = time.perf_counter()
-        found = describer.describe(cloud)
-        if args.device == "cuda":
-            torch.cuda.synchronize()
-        times.append(time.perf_counter() - t0)
-        keypoints.append(len(found.keypoints))
-        voxelised.append(len(describer.model.prepare(cloud).points[0]))
+    for _ in range(args.repeat):
+        for cloud in clouds[1:]:
+            t0 = time.perf_counter()
+            found = describer.describe(cloud)
+            if args.device == "cuda":
+                torch.cuda.synchronize()
+            times.append(time.perf_counter() - t0)
+            keypoints.append(len(found.keypoints))
+            voxelised.append(len(describer.model.prepare(cloud).points[0]))
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
         "| device | threads | raw points | 0.3 m voxels | keypoints | time per keyframe (s) "
@@ -67,6 +75,10 @@ def main() -> None:
         f"{np.mean(voxelised):.0f} | {np.mean(keypoints):.0f} | {np.median(times):.2f} | "
         f"{peak_mb:.0f} |"
     )
+    if args.profile:
+        with torch.profiler.profile() as prof:
+            describer.describe(clouds[1])
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=args.profile))
 
 
 if __name__ == "__main__":

@@ -7,8 +7,8 @@ the ``s`` smallest entries of ``D`` (of all entries when ``n_a * n_b < s``).
 Per session pair (``session_a < session_b``; ``session_a == session_b`` for intra-session pairs):
 
 1. Both descriptor files are streamed once: a pooled global descriptor per keyframe is computed
-   and the local descriptors are copied to a temporary raw float32 file that is memory-mapped, so
-   later random access by keyframe costs no Parquet decoding and little resident memory.
+   and the local descriptors are copied to a temporary raw float32 file, so later access to a
+   block of keyframes is one plain read (no Parquet decoding) and memory stays bounded.
 2. Prefilter: ``global`` retrieves the ``top_k`` nearest keyframes by global-descriptor distance
    for every keyframe of either session (both directions, union); ``exhaustive`` takes all pairs.
 3. Exact inter-scan distance of every retrieved pair (see ``_Scorer``): blocks of
@@ -19,8 +19,13 @@ Per session pair (``session_a < session_b``; ``session_a == session_b`` for intr
    and column maxima give a provable bound on the s-th best entry; only entries that can still
    be among the ``s`` best (the bfloat16 rounding error is bounded rigorously) are recomputed
    exactly from the float32 descriptors, and the ``s`` smallest exact distances are averaged.
-   The result equals a brute-force float64 computation to about 1e-7.
+   The result equals a brute-force float64 computation to about 1e-7. On CPU, ``threads``
+   batches run in parallel, each single-threaded.
 4. Selection (see ``select_candidates``).
+
+Memory: two blocks per session pair (float32 + bfloat16, about 0.6 GB each for 256 keyframes of
+1,500 x 256) plus per-thread batch buffers; disk: the temporary raw files, as large as the
+descriptors, under ``WORK/candidates/.tmp-*`` (removed at the end).
 
 Output ``WORK/candidates/<a>__<b>-<method>.parquet`` (table ``candidates``): every retrieved pair
 with its exact distance and ``selected`` flag. The Parquet schema metadata ``gmld.key`` holds a
@@ -51,9 +56,9 @@ import torch
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
 
-from gmld_logs.errors import SchemaError, StageError
+from gmld_logs.errors import OutputError, SchemaError, StageError
 from gmld_logs.stages.describe import descriptors_path
-from gmld_logs.tables import atomic_path, check_table, read_table, writer_options
+from gmld_logs.tables import atomic_path, check_table, read_table, table_schema, writer_options
 
 #: ``progress(label, done, total)``: keyframe pairs scored so far for the session pair ``label``.
 Progress = Callable[[str, int, int], None]
@@ -136,6 +141,8 @@ class PairSummary:
     selected: int
     status: Literal["computed", "reused", "reselected"]
     seconds: float
+    #: seconds by step: load (stream descriptor files), prefilter, score (exact distances)
+    timings: dict[str, float] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -238,8 +245,9 @@ def pool_descriptors(desc: NDArray[np.float32], pooling: Pooling) -> NDArray[np.
     if pooling == "mean":
         out = x.mean(0)
     elif pooling == "gem":
-        pos = np.cbrt(np.mean(np.maximum(x, 0) ** 3, 0))
-        neg = np.cbrt(np.mean(np.maximum(-x, 0) ** 3, 0))
+        cube = x * x * x  # sign-preserving; x ** 3 is ten times slower in numpy
+        pos = np.cbrt(np.maximum(cube, 0).mean(0))
+        neg = np.cbrt(np.maximum(-cube, 0).mean(0))
         out = np.concatenate([pos, neg])
     else:
         out = np.concatenate([_normalised(x.mean(0)), _normalised(x.max(0))])
@@ -262,7 +270,7 @@ class _Session:
     counts: NDArray[np.int64]  # (N,) keypoints
     starts: NDArray[np.int64]  # (N,) first row in ``raw``
     global_desc: torch.Tensor  # (N, Dg) float32, unit rows
-    raw: NDArray[np.float32]  # (rows, D), a plain view of the memory-mapped raw file
+    raw_path: Path  # (rows, D) float32, row-major
     max_norm: float
     norm_dev: float  # max | |f|^2 - 1 |
 
@@ -270,10 +278,16 @@ class _Session:
     def unit(self) -> bool:
         return self.norm_dev <= _UNIT_TOL
 
-    def rows(self, index: int) -> NDArray[np.float32]:
-        """Local descriptors of the keyframe at file position ``index``."""
-        start = int(self.starts[index])
-        return self.raw[start : start + int(self.counts[index])]
+    def read(self, lo: int, hi: int) -> NDArray[np.float32]:
+        """Local descriptors of the keyframes at file positions ``lo:hi``, stacked."""
+        if hi <= lo:
+            return np.zeros((0, self.dim), np.float32)
+        start = int(self.starts[lo])
+        rows = int(self.starts[hi - 1] + self.counts[hi - 1]) - start
+        flat = np.fromfile(
+            self.raw_path, np.float32, count=rows * self.dim, offset=start * self.dim * 4
+        )
+        return flat.reshape(rows, self.dim)
 
 
 def _load_session(
@@ -290,39 +304,34 @@ def _load_session(
     dims: set[int] = set()
     max_norm = norm_dev = 0.0
     try:
-        reader = pq.ParquetFile(path)
-        with raw_path.open("wb") as out:
-            for batch in reader.iter_batches(batch_size=16, columns=columns):
-                n = batch["num_keypoints"].to_numpy().astype(np.int64)
-                dim = batch["descriptor_dim"].to_numpy().astype(np.int64)
-                dims.update(dim.tolist())
-                flat = np.ascontiguousarray(batch["descriptors"].flatten().to_numpy(), np.float32)
-                if len(dims) > 1 or len(flat) != int((n * dim).sum()):
-                    raise StageError(
-                        f"{path}: descriptor lengths do not match num_keypoints x "
-                        f"descriptor_dim; run `gmld describe {work}` again"
-                    )
+        out = raw_path.open("wb")
+    except OSError as err:
+        raise OutputError(f"{raw_path}: cannot write ({err}); check {tmp.parent}") from err
+    with out:
+        for batch in _batches(path, columns):
+            n = batch["num_keypoints"].to_numpy().astype(np.int64)
+            dim = batch["descriptor_dim"].to_numpy().astype(np.int64)
+            dims.update(dim.tolist())
+            flat = np.ascontiguousarray(batch["descriptors"].flatten().to_numpy(), np.float32)
+            if len(dims) > 1 or len(flat) != int((n * dim).sum()):
+                raise StageError(
+                    f"{path}: descriptor lengths do not match num_keypoints x "
+                    f"descriptor_dim; run `gmld describe {work}` again"
+                )
+            try:
                 out.write(flat.data)
-                local = flat.reshape(-1, int(dim[0]) if len(dim) else 1)
-                sq = np.einsum("ij,ij->i", local, local)
-                if len(sq):
-                    max_norm = max(max_norm, float(np.sqrt(sq.max())))
-                    norm_dev = max(norm_dev, float(np.abs(sq - 1).max()))
-                pooled += [
-                    pool_descriptors(x, cfg.pooling) for x in np.split(local, np.cumsum(n)[:-1])
-                ]
-                keyframes.append(batch["keyframe"].to_numpy().astype(np.int64))
-                counts.append(n)
-    except (OSError, pa.ArrowInvalid, KeyError) as err:
-        raise SchemaError(f"{path}: cannot read descriptors ({err})") from err
+            except OSError as err:
+                raise OutputError(f"{raw_path}: cannot write ({err}); check free disk") from err
+            local = flat.reshape(-1, int(dim[0]) if len(dim) else 1)
+            sq = np.einsum("ij,ij->i", local, local)
+            if len(sq):
+                max_norm = max(max_norm, float(np.sqrt(sq.max())))
+                norm_dev = max(norm_dev, float(np.abs(sq - 1).max()))
+            pooled += [pool_descriptors(x, cfg.pooling) for x in np.split(local, np.cumsum(n)[:-1])]
+            keyframes.append(batch["keyframe"].to_numpy().astype(np.int64))
+            counts.append(n)
     dim = dims.pop() if dims else 1
     count = np.concatenate(counts) if counts else np.zeros(0, np.int64)
-    total = int(count.sum())
-    raw = (
-        np.asarray(np.memmap(raw_path, np.float32, mode="c", shape=(total, dim)))
-        if total
-        else np.zeros((0, dim), np.float32)
-    )
     return _Session(
         name=session,
         meta=meta,
@@ -331,10 +340,21 @@ def _load_session(
         counts=count,
         starts=np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64),
         global_desc=torch.from_numpy(np.stack(pooled)) if pooled else torch.zeros(0, 1),
-        raw=raw,
+        raw_path=raw_path,
         max_norm=max_norm,
         norm_dev=norm_dev,
     )
+
+
+def _batches(path: Path, columns: list[str]) -> Iterator[pa.RecordBatch]:
+    """Record batches of a descriptors file; ``SchemaError`` naming the file when unreadable."""
+    try:
+        # pre_buffer (pyarrow's default) would hold every column chunk read so far: the whole
+        # file in memory, and three times the decoding time
+        reader = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
+        yield from reader.iter_batches(batch_size=16, columns=columns)
+    except (OSError, pa.ArrowInvalid, KeyError) as err:
+        raise SchemaError(f"{path}: cannot read descriptors ({err})") from err
 
 
 def _check_compatible(a: _Session, b: _Session, work: Path) -> None:
@@ -434,38 +454,47 @@ class _Block:
     lo: int
     hi: int
     data: torch.Tensor  # (K, n_max, D') matmul operand, zero rows as padding
-    counts: torch.Tensor  # (K,) keypoints
-    max_norm: float  # of the float32 descriptors
-    round_err: float  # max over rows of |rounded - float32|
-    norm_dev: float  # max | |f|^2 - 1 |
+    exact: torch.Tensor  # (rows, D) the float32 descriptors of the keyframes, stacked
+    offsets: NDArray[np.int64]  # (K,) first row of each keyframe in ``exact``
+    counts: NDArray[np.int64]  # (K,) keypoints
+    bounds: _Bounds
 
 
 def _segment_first(seg: torch.Tensor, key: torch.Tensor, k: int) -> torch.Tensor:
     """Mask of the ``k`` elements with the largest ``key`` within each segment id ``seg``."""
-    order = torch.argsort(key, descending=True, stable=True)
-    order = order[torch.argsort(seg[order], stable=True)]
-    sorted_seg = seg[order]
-    counts = torch.bincount(sorted_seg)
+    if len(seg) == 0:
+        return torch.zeros(0, dtype=torch.bool, device=seg.device)
+    if not bool((seg[1:] >= seg[:-1]).all()):
+        order = torch.argsort(seg, stable=True)
+        mask = torch.zeros(len(seg), dtype=torch.bool, device=seg.device)
+        mask[order] = _segment_first(seg[order], key[order], k)
+        return mask
+    # sorted segments: pad each to the longest, take the top k per row
+    counts = torch.bincount(seg)
     start = torch.cumsum(counts, 0) - counts
-    rank = torch.arange(len(order), device=seg.device) - start[sorted_seg]
-    mask = torch.zeros(len(order), dtype=torch.bool, device=seg.device)
-    mask[order[rank < k]] = True
+    pos = torch.arange(len(seg), device=seg.device) - start[seg]
+    padded = torch.full((len(counts), int(counts.max())), -math.inf, dtype=key.dtype)
+    padded[seg, pos] = key
+    top = torch.topk(padded, min(k, padded.shape[1]), dim=1).indices
+    chosen = top < counts[:, None]
+    mask = torch.zeros(len(seg), dtype=torch.bool, device=seg.device)
+    mask[(start[:, None] + top)[chosen]] = True
     return mask
 
 
 def _exact_d2(
-    a: _Session, b: _Session, rows_a: NDArray[np.int64], rows_b: NDArray[np.int64]
+    fa: torch.Tensor, fb: torch.Tensor, rows_a: NDArray[np.int64], rows_b: NDArray[np.int64]
 ) -> torch.Tensor:
-    """Squared descriptor distances of raw rows ``rows_a[e]`` and ``rows_b[e]``.
+    """Squared distances of rows ``fa[rows_a[e]]`` and ``fb[rows_b[e]]`` (float32, ``(R, D)``).
 
     Float32 differences, float64 sums: relative error about 1e-7.
     """
     out = torch.empty(len(rows_a), dtype=torch.float64)
     step = 1 << 14
     for lo in range(0, len(rows_a), step):
-        fa = torch.from_numpy(a.raw[rows_a[lo : lo + step]])
-        fb = torch.from_numpy(b.raw[rows_b[lo : lo + step]])
-        out[lo : lo + step] = (fa - fb).square().sum(1, dtype=torch.float64)
+        ia = torch.from_numpy(rows_a[lo : lo + step])
+        ib = torch.from_numpy(rows_b[lo : lo + step])
+        out[lo : lo + step] = torch.linalg.vector_norm(fa[ia] - fb[ib], dim=1).double().square()
     return out
 
 
@@ -480,6 +509,28 @@ def dense_inter_scan_distance(f: NDArray[np.float32], g: NDArray[np.float32], s:
     return float(torch.topk(flat, k, largest=False).values.sqrt().mean())
 
 
+@dataclass(frozen=True)
+class _Precision:
+    """A matmul precision: operand/output dtype, its integer view and unit roundoff."""
+
+    dtype: torch.dtype
+    key: torch.dtype
+    u: float
+
+
+_BF16 = _Precision(torch.bfloat16, torch.int16, _U_BF16)
+_F32 = _Precision(torch.float32, torch.int32, _U_F32)
+
+
+@dataclass(frozen=True)
+class _Bounds:
+    """Per side inputs of the error bound: max norm, max rounding-error norm, norm deviation."""
+
+    max_norm: float
+    round_err: float
+    norm_dev: float
+
+
 class _Scorer:
     """Exact inter-scan distances of keyframe pairs of two sessions, batched.
 
@@ -487,10 +538,10 @@ class _Scorer:
     bfloat16 (or float32) batched matmul. General path (e.g. FPFH): ``S = c - |f - g|^2`` from a
     float32 matmul of augmented vectors ``[2f, -|f|^2, 1] . [g, 1, c - |g|^2]`` with
     ``c = (max|f| + max|g|)^2``, so that ``S >= 0``. ``P`` is the exact score (``1 - d^2/2``
-    resp. ``c - d^2``, from the float64 distance) and ``|P - S| <= eta`` is a rigorous bound of
+    resp. ``c - d^2``, from the exact distance) and ``|P - S| <= eta`` is a rigorous bound of
     the rounding error (see ``eta``). Positive floats order like their bit patterns, so the
-    full-matrix reductions run on the integer view of ``S`` (about 10x faster on CPU than float
-    reductions of bfloat16). For a batch of pairs:
+    full-matrix reductions run on the integer view of ``S`` (several times faster on CPU than
+    float reductions of bfloat16). For a batch of pairs:
 
     1. ``u`` = s-th largest column maximum: ``s`` entries have ``S >= u``, so the s-th best
        exact score is ``>= u - eta`` and every entry of the true top ``s`` has ``S >= u - 2 eta``;
@@ -499,8 +550,10 @@ class _Scorer:
        exact ``P`` bounds the s-th best from below, so only entries with ``S >= L - eta`` remain;
     4. those are recomputed exactly and the ``s`` smallest exact distances averaged.
 
-    Pairs with fewer than ``s`` keypoints in b, a non-positive bound, or too many surviving
-    entries (degenerate descriptors) are computed densely in float64 instead.
+    A pair with too many surviving entries (near-identical descriptors make bfloat16 bounds
+    loose) is redone with a float32 matmul, whose bound is ~1e-5; pairs with fewer than ``s``
+    keypoints in b, a non-positive bound or still too many entries are computed densely in
+    float64.
     """
 
     def __init__(self, a: _Session, b: _Session, cfg: CandidatesConfig) -> None:
@@ -508,24 +561,60 @@ class _Scorer:
         self.device = torch.device(cfg.device)
         self.similarity = a.unit and b.unit
         self.offset = 0.0 if self.similarity else (a.max_norm + b.max_norm) ** 2
-        if self.similarity and cfg.matmul_dtype == "bfloat16":
-            self.dtype, self.key_dtype, self.u_out = torch.bfloat16, torch.int16, _U_BF16
-        else:
-            self.dtype, self.key_dtype, self.u_out = torch.float32, torch.int32, _U_F32
-        self.fallbacks = 0
-        self.block_cap = 16 * cfg.s
+        use_bf16 = self.similarity and cfg.matmul_dtype == "bfloat16"
+        self.precision = _BF16 if use_bf16 and self._bf16_bound_holds() else _F32
+        self.block_cap = 64 * cfg.s  # row groups with a candidate, per pair
+        self.entry_cap = 16 * cfg.s  # exact recomputations, per pair
+        self.redone = 0  # pairs redone in float32
+        self.fallbacks = 0  # pairs computed densely
         self._local = threading.local()
         self._lock = threading.Lock()
 
-    def _buffer(self, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+    def _bf16_bound_holds(self) -> bool:
+        """Check once that this machine's bfloat16 matmul stays within the bound ``eta``."""
+        gen = torch.Generator().manual_seed(0)
+        f = torch.nn.functional.normalize(torch.randn(256, self.a.dim, generator=gen), dim=1)
+        g = torch.nn.functional.normalize(torch.randn(256, self.a.dim, generator=gen), dim=1)
+        g[:128] = torch.nn.functional.normalize(f[:128] + 0.1 * g[:128], dim=1)
+        fb, gb = f.to(self.device, torch.bfloat16), g.to(self.device, torch.bfloat16)
+        approx = torch.bmm(fb[None], gb[None].transpose(1, 2))[0].double().cpu()
+        exact = f.double() @ g.double().T
+        bounds = [
+            _Bounds(1.0, float((x.to(torch.bfloat16).float() - x).norm(dim=1).max()), 1e-6)
+            for x in (f, g)
+        ]
+        eta = self.eta(bounds[0], bounds[1], self.a.dim, _BF16, torch.tensor([1.0]))
+        return float((approx - exact).abs().max()) <= 0.8 * float(eta[0])
+
+    def _buffer(self, name: str, shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
         """A reused per-thread scratch tensor (fresh large allocations cost page faults)."""
         buffers: dict[str, torch.Tensor] = self._local.__dict__.setdefault("buffers", {})
         numel = math.prod(shape)
         buf = buffers.get(name)
-        if buf is None or buf.numel() < numel:
-            buf = torch.empty(numel, dtype=self.dtype, device=self.device)
+        if buf is None or buf.numel() < numel or buf.dtype != dtype:
+            buf = torch.empty(numel, dtype=dtype, device=self.device)
             buffers[name] = buf
         return buf[:numel].view(shape)
+
+    def _operand(
+        self, f: torch.Tensor, side: Literal["a", "b"], precision: _Precision
+    ) -> tuple[torch.Tensor, _Bounds]:
+        """Matmul operand of one keyframe's ``(n, D)`` float32 descriptors and its bounds."""
+        sq = f.square().sum(1)
+        if not len(f):
+            return f.to(precision.dtype), _Bounds(0.0, 0.0, 0.0)
+        max_norm = float(sq.max().sqrt())
+        norm_dev = float((sq - 1).abs().max())
+        one = torch.ones_like(sq)[:, None]
+        round_err = 0.0
+        if self.similarity:
+            op = f.to(precision.dtype)
+            round_err = float((op.float() - f).norm(dim=1).max())
+        elif side == "a":
+            op = torch.cat([2 * f, -sq[:, None], one], 1)
+        else:
+            op = torch.cat([f, one, self.offset - sq[:, None]], 1)
+        return op, _Bounds(max_norm, round_err, norm_dev)
 
     def block(self, session: _Session, lo: int, hi: int, side: Literal["a", "b"]) -> _Block:
         """Keyframes ``lo:hi`` of ``session`` as matmul operands (zero rows pad to n_max)."""
@@ -533,62 +622,50 @@ class _Scorer:
         n_max = max(int(counts.max()) if len(counts) else 0, 1)
         n_max = -(-n_max // _GROUP) * _GROUP
         dim = session.dim + (0 if self.similarity else 2)
-        data = torch.zeros((hi - lo, n_max, dim), dtype=self.dtype)
-        max_norm = round_err = norm_dev = 0.0
-        for k in range(hi - lo):
-            f = torch.from_numpy(session.rows(lo + k))
-            if not len(f):
-                continue
-            sq = f.square().sum(1)
-            max_norm = max(max_norm, float(sq.max().sqrt()))
-            norm_dev = max(norm_dev, float((sq - 1).abs().max()))
-            one = torch.ones_like(sq)[:, None]
-            if self.similarity:
-                op = f.to(self.dtype)
-                round_err = max(round_err, float((op.float() - f).norm(dim=1).max()))
-            elif side == "a":
-                op = torch.cat([2 * f, -sq[:, None], one], 1)
-            else:
-                op = torch.cat([f, one, self.offset - sq[:, None]], 1)
-            data[k, : len(f)] = op
-        return _Block(
-            lo,
-            hi,
-            data.to(self.device),
-            torch.from_numpy(counts.copy()).to(self.device),
-            max_norm,
-            round_err,
-            norm_dev,
-        )
+        data = torch.zeros((hi - lo, n_max, dim), dtype=self.precision.dtype)
+        exact = torch.from_numpy(session.read(lo, hi))
+        bounds = _Bounds(0.0, 0.0, 0.0)
+        for k, f in enumerate(torch.split(exact, counts.tolist())):
+            op, b = self._operand(f, side, self.precision)
+            data[k, : len(op)] = op
+            bounds = _Bounds(
+                max(bounds.max_norm, b.max_norm),
+                max(bounds.round_err, b.round_err),
+                max(bounds.norm_dev, b.norm_dev),
+            )
+        offsets = session.starts[lo:hi] - (session.starts[lo] if hi > lo else 0)
+        return _Block(lo, hi, data.to(self.device), exact, offsets, counts.copy(), bounds)
 
-    def eta(self, ba: _Block, bb: _Block, magnitude: torch.Tensor) -> torch.Tensor:
+    def eta(
+        self, ba: _Bounds, bb: _Bounds, dim: int, precision: _Precision, magnitude: torch.Tensor
+    ) -> torch.Tensor:
         """Per pair bound of ``|P - S|`` for the entries that matter (``|S| <= magnitude``).
 
         ``c`` bounds everything but the output rounding: input rounding (Cauchy-Schwarz on the
         rows' actual rounding-error vectors), float32 accumulation (``2 K u`` times the sum of
         the products' magnitudes) and, on the similarity path, half the deviation of squared
-        norms from 1. The output rounding adds ``u |x|`` with ``|x| <= magnitude + eta + c``, so
-        ``eta = (c (1 + u) + u magnitude) / (1 - 2u)`` suffices; times 1.25 for safety.
+        norms from 1. The output rounding adds at most ``u 2^floor(log2 M)`` for results
+        ``|x| <= M`` where ``M = magnitude + eta' + c`` with ``eta'`` the cruder bound from
+        ``u |x|``; times 1.1 for safety.
         """
         ma, mb, ra, rb = ba.max_norm, bb.max_norm, ba.round_err, bb.round_err
-        gamma = 2 * ba.data.shape[2] * _U_F32
+        gamma = 2 * dim * _U_F32
         if self.similarity:
             inputs = ma * rb + ra * mb + ra * rb
             accum = gamma * (ma + ra) * (mb + rb)
             c = inputs + accum + 0.5 * (ba.norm_dev + bb.norm_dev) + 1e-6
         else:
             c = 2 * gamma * 2 * self.offset + 1e-12
-        u = self.u_out
-        return 1.25 * (c * (1 + u) + u * magnitude) / (1 - 2 * u)
+        u = precision.u
+        crude = (c * (1 + u) + u * magnitude) / (1 - 2 * u)
+        top = (magnitude + crude + c).clamp(min=1e-30)
+        return 1.1 * (c + u * torch.exp2(torch.floor(torch.log2(top))))
 
-    def _key_floor(self, value: torch.Tensor) -> torch.Tensor:
+    def _key_floor(self, value: torch.Tensor, precision: _Precision) -> torch.Tensor:
         """Integer key of the largest representable score ``<= value`` (``value > 0``)."""
-        rounded = value.to(self.dtype)
-        key = rounded.view(self.key_dtype).clone()
+        rounded = value.to(precision.dtype)
+        key = rounded.view(precision.key).clone()
         return torch.where(rounded.double() > value, key - 1, key)
-
-    def _value(self, key: torch.Tensor) -> torch.Tensor:
-        return key.contiguous().view(self.dtype).double()
 
     def score(
         self,
@@ -617,22 +694,24 @@ class _Scorer:
     ) -> None:
         kblock = self.cfg.block_keyframes
         ga, gb = ia // kblock, ib // kblock
-        # serpentine order over b-blocks so consecutive a-blocks share the b-block in memory
-        gb_order = np.where(ga % 2 == 0, gb, -gb)
+        # serpentine order over b-blocks so consecutive a-blocks share the b-block in memory;
         # within a block pair, similar keypoint counts share a batch (it pads to its largest)
+        gb_order = np.where(ga % 2 == 0, gb, -gb)
         count_a, count_b = self.a.counts[ia], self.b.counts[ib]
         order = np.lexsort((ib, ia, count_b, count_a // 64, gb_order, ga))
         done = 0
         cache: dict[tuple[str, int], _Block] = {}
-        streams = self.cfg.threads or torch.get_num_threads()
+        cpu = self.device.type == "cpu"
+        streams = (self.cfg.threads or torch.get_num_threads()) if cpu else 1
         threads = torch.get_num_threads()
         # CPU: parallel single-threaded batches (no barrier waits when a core is busy elsewhere)
-        if self.device.type == "cpu" and streams > 1:
+        if streams > 1:
             torch.set_num_threads(1)
         try:
             with ThreadPoolExecutor(max_workers=streams) as pool:
                 for group in _runs(ga[order] * (int(gb.max()) + 1) + gb[order]):
                     sel = order[group]
+                    ba = bb = None  # let a replaced block go before its successor loads
                     ba = self._cached(cache, "a", int(ga[sel[0]]))
                     bb = self._cached(cache, "b", int(gb[sel[0]]))
                     parts = [
@@ -667,31 +746,99 @@ class _Scorer:
     def _batch(
         self, ba: _Block, bb: _Block, ka: NDArray[np.int64], kb: NDArray[np.int64]
     ) -> NDArray[np.float32]:
-        s = self.cfg.s
         n_pairs = len(ka)
         ka_t = torch.from_numpy(ka).to(self.device)
         kb_t = torch.from_numpy(kb).to(self.device)
-        na, nb = ba.counts[ka_t].cpu(), bb.counts[kb_t].cpu()
+        na, nb = ba.counts[ka], bb.counts[kb]
         na_max = max(-(-int(na.max()) // _GROUP) * _GROUP, _GROUP)
         nb_max = max(-(-int(nb.max()) // _GROUP) * _GROUP, _GROUP)
-        op_a = self._buffer("a", (n_pairs, na_max, ba.data.shape[2]))
-        op_b = self._buffer("b", (n_pairs, nb_max, bb.data.shape[2]))
+        dtype = self.precision.dtype
+        op_a = self._buffer("a", (n_pairs, na_max, ba.data.shape[2]), dtype)
+        op_b = self._buffer("b", (n_pairs, nb_max, bb.data.shape[2]), dtype)
         torch.index_select(ba.data[:, :na_max], 0, ka_t, out=op_a)
         torch.index_select(bb.data[:, :nb_max], 0, kb_t, out=op_b)
         # zero padding rows/columns score 0: below every threshold used (all are > 0), so they
         # never enter the top s, like +inf distances
-        sim = self._buffer("sim", (n_pairs, na_max, nb_max))
+        sim = self._buffer("sim", (n_pairs, na_max, nb_max), dtype)
         torch.bmm(op_a, op_b.transpose(1, 2), out=sim)
+        rows_a, rows_b = ba.offsets[ka], bb.offsets[kb]
+        result = self._solve(
+            sim,
+            na,
+            nb,
+            (ba.exact, rows_a),
+            (bb.exact, rows_b),
+            ba.bounds,
+            bb.bounds,
+            self.precision,
+        )
+        for p in np.flatnonzero(np.isnan(result)).tolist():
+            f = ba.exact[int(rows_a[p]) : int(rows_a[p] + na[p])]
+            g = bb.exact[int(rows_b[p]) : int(rows_b[p] + nb[p])]
+            result[p] = self._redo(f, g)
+        return result.astype(np.float32)
+
+    def _redo(self, f: torch.Tensor, g: torch.Tensor) -> float:
+        """One pair again: float32 matmul (similarity path), else dense float64."""
+        if self.similarity and self.precision is _BF16:
+            with self._lock:
+                self.redone += 1
+            op_a, bounds_a = self._operand(f, "a", _F32)
+            op_b, bounds_b = self._operand(g, "b", _F32)
+            pad_a = -(-max(len(f), 1) // _GROUP) * _GROUP
+            sim = torch.zeros((1, pad_a, len(g)), dtype=torch.float32, device=self.device)
+            sim[0, : len(f)] = op_a.to(self.device) @ op_b.to(self.device).T
+            result = self._solve(
+                sim,
+                np.array([len(f)]),
+                np.array([len(g)]),
+                (f, np.zeros(1, np.int64)),
+                (g, np.zeros(1, np.int64)),
+                bounds_a,
+                bounds_b,
+                _F32,
+            )
+            if not np.isnan(result[0]):
+                return float(result[0])
+        with self._lock:
+            self.fallbacks += 1
+        return dense_inter_scan_distance(f.numpy(), g.numpy(), self.cfg.s)
+
+    def _solve(
+        self,
+        sim: torch.Tensor,
+        na: NDArray[np.int64],
+        nb: NDArray[np.int64],
+        exact_a: tuple[torch.Tensor, NDArray[np.int64]],
+        exact_b: tuple[torch.Tensor, NDArray[np.int64]],
+        bounds_a: _Bounds,
+        bounds_b: _Bounds,
+        precision: _Precision,
+    ) -> NDArray[np.float64]:
+        """Inter-scan distances of the pairs of ``sim``; NaN where this precision cannot tell.
+
+        ``exact_a``/``exact_b``: float32 descriptor rows and the first row of each pair's keyframe.
+        """
+        s = self.cfg.s
+        n_pairs, na_max, nb_max = sim.shape
         n_grp = na_max // _GROUP
-        keys = sim.view(self.key_dtype).view(n_pairs, n_grp, _GROUP, nb_max)
+        keys = sim.view(precision.key).view(n_pairs, n_grp, _GROUP, nb_max)
         gmax = keys.amax(dim=2)  # (P, n_grp, nb_max): maxima over groups of 16 rows
         cmax = gmax.amax(dim=1)  # (P, nb_max): column maxima
-        u = self._value(torch.topk(cmax, min(s, nb_max), dim=1).values[:, -1]).cpu()
-        peak = self._value(cmax.amax(dim=1)).cpu()
-        eta = self.eta(ba, bb, torch.maximum(peak.abs(), u.abs()).nan_to_num(posinf=0.0))
+
+        def value(key: torch.Tensor) -> torch.Tensor:
+            return key.contiguous().view(precision.dtype).double().cpu()
+
+        u = value(torch.topk(cmax, min(s, nb_max), dim=1).values[:, -1])
+        peak = value(cmax.amax(dim=1))
+        magnitude = torch.maximum(peak.abs(), u.abs()).nan_to_num(posinf=0.0)
+        dim = self.a.dim + (0 if self.similarity else 2)
+        eta = self.eta(bounds_a, bounds_b, dim, precision, magnitude)
         thr = u - 2 * eta
-        dense = (nb < s) | (na == 0) | ~(thr > 0) | ~torch.isfinite(thr)
-        thr_key = self._key_floor(torch.where(dense, 1.0, thr).to(self.device))
+        na_t, nb_t = torch.from_numpy(na), torch.from_numpy(nb)
+        dense = (nb_t < s) | (na_t == 0) | ~(thr > 0) | ~torch.isfinite(thr)
+        redo = torch.zeros(n_pairs, dtype=torch.bool)
+        thr_key = self._key_floor(torch.where(dense, 1.0, thr).to(self.device), precision)
         # columns, then groups of 16 rows, that hold an entry >= thr
         cols = (cmax >= thr_key[:, None]).nonzero()
         cols = cols[~dense.to(self.device)[cols[:, 0]]]
@@ -700,66 +847,73 @@ class _Scorer:
         p_i, grp, col = col_p[hit[:, 0]], hit[:, 1], col_j[hit[:, 0]]
         over = torch.bincount(p_i, minlength=n_pairs).cpu() > self.block_cap
         if bool(over.any()):
-            dense |= over
+            redo |= over
             keep = ~over.to(self.device)[p_i]
             p_i, grp, col = p_i[keep], grp[keep], col[keep]
-        result = torch.full((n_pairs,), math.inf, dtype=torch.float64)
+        result = torch.full((n_pairs,), math.nan, dtype=torch.float64)
         if len(p_i):
-            sparse = self._sparse(ba, bb, ka, kb, sim, (p_i, grp, col), thr_key, eta)
-            result[~dense] = sparse[~dense]
-        for p in torch.nonzero(dense).reshape(-1).tolist():
+            hits = (p_i, grp, col)
+            sparse, too_many = self._sparse(sim, hits, thr_key, eta, exact_a, exact_b, precision)
+            redo |= too_many
+            ok = ~dense & ~redo
+            result[ok] = sparse[ok]
+        for p in torch.nonzero(dense & ~redo).reshape(-1).tolist():
             with self._lock:
                 self.fallbacks += 1
+            start_a, start_b = int(exact_a[1][p]), int(exact_b[1][p])
             result[p] = dense_inter_scan_distance(
-                self.a.rows(ba.lo + int(ka[p])), self.b.rows(bb.lo + int(kb[p])), s
+                exact_a[0][start_a : start_a + int(na[p])].numpy(),
+                exact_b[0][start_b : start_b + int(nb[p])].numpy(),
+                s,
             )
-        return result.numpy().astype(np.float32)
+        return result.numpy()
 
     def _sparse(
         self,
-        ba: _Block,
-        bb: _Block,
-        ka: NDArray[np.int64],
-        kb: NDArray[np.int64],
         sim: torch.Tensor,
         hits: tuple[torch.Tensor, torch.Tensor, torch.Tensor],
         thr_key: torch.Tensor,
         eta: torch.Tensor,
-    ) -> torch.Tensor:
+        exact_a: tuple[torch.Tensor, NDArray[np.int64]],
+        exact_b: tuple[torch.Tensor, NDArray[np.int64]],
+        precision: _Precision,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Exact distances from the candidate entries; also which pairs had too many."""
         s = self.cfg.s
         n_pairs, na_max, nb_max = sim.shape
         p_i, grp, col = hits
         rows = grp[:, None] * _GROUP + torch.arange(_GROUP, device=sim.device)[None, :]
         flat = (p_i[:, None] * na_max + rows) * nb_max + col[:, None]
         vals = sim.reshape(-1)[flat]  # (hits, _GROUP)
-        ent = (vals.view(self.key_dtype) >= thr_key[p_i][:, None]).nonzero()
+        ent = (vals.view(precision.key) >= thr_key[p_i][:, None]).nonzero()
         e_hit, e_r = ent[:, 0], ent[:, 1]
         pair = p_i[e_hit].cpu()
         row_e = rows[e_hit, e_r].cpu()
         col_e = col[e_hit].cpu()
         approx = vals[e_hit, e_r].double().cpu()
-        base_a = torch.from_numpy(self.a.starts[ba.lo + ka])
-        base_b = torch.from_numpy(self.b.starts[bb.lo + kb])
-        rows_a = (base_a[pair] + row_e).numpy()
-        rows_b = (base_b[pair] + col_e).numpy()
+        fa, fb = exact_a[0], exact_b[0]
+        raw_a = (torch.from_numpy(exact_a[1])[pair] + row_e).numpy()
+        raw_b = (torch.from_numpy(exact_b[1])[pair] + col_e).numpy()
         # stage 1: the s best by the approximate score, exactly
         first = _segment_first(pair, approx, s)
         d2 = torch.full((len(pair),), math.nan, dtype=torch.float64)
         sel = first.numpy()
-        d2[first] = _exact_d2(self.a, self.b, rows_a[sel], rows_b[sel])
+        d2[first] = _exact_d2(fa, fb, raw_a[sel], raw_b[sel])
         low = torch.full((n_pairs,), math.inf, dtype=torch.float64)
         low.scatter_reduce_(0, pair[first], self._score_of(d2[first]), reduce="amin")
         # stage 2: whatever can still beat the s-th best
         rest = ~first & (approx >= low[pair] - eta[pair])
+        too_many = torch.bincount(pair[rest], minlength=n_pairs) > self.entry_cap
+        rest &= ~too_many[pair]
         sel = rest.numpy()
-        d2[rest] = _exact_d2(self.a, self.b, rows_a[sel], rows_b[sel])
+        d2[rest] = _exact_d2(fa, fb, raw_a[sel], raw_b[sel])
         known = first | rest
         pair_k, d2_k = pair[known], d2[known].clamp(min=0)
         top = _segment_first(pair_k, -d2_k, s)
         sums = torch.zeros(n_pairs, dtype=torch.float64)
         sums.scatter_add_(0, pair_k[top], d2_k[top].sqrt())
         cnt = torch.bincount(pair_k[top], minlength=n_pairs).double()
-        return sums / cnt.clamp(min=1)
+        return sums / cnt.clamp(min=1), too_many
 
     def _score_of(self, d2: torch.Tensor) -> torch.Tensor:
         return 1 - d2 / 2 if self.similarity else self.offset - d2
@@ -866,14 +1020,19 @@ def _pair_table(
     b: _Session,
     cfg: CandidatesConfig,
     progress: Progress | None = None,
+    timings: dict[str, float] | None = None,
 ) -> pa.Table:
     label = f"{a.name}__{b.name}"
+    t0 = time.perf_counter()
     ia, ib, gdist = retrieve_pairs(a, b, cfg)
+    t1 = time.perf_counter()
     scorer = _Scorer(a, b, cfg)
     report = None if progress is None else (lambda done: progress(label, done, len(ia)))
     if progress is not None:
         progress(label, 0, len(ia))
     dist = scorer.score(ia, ib, report)
+    if timings is not None:
+        timings.update(prefilter=t1 - t0, score=time.perf_counter() - t1)
     ka, kb = a.keyframes[ia], b.keyframes[ib]
     order = np.lexsort((kb, ka))
     ka, kb, gdist, dist = ka[order], kb[order], gdist[order], dist[order]
@@ -910,6 +1069,17 @@ class _Loaded:
             self.sessions[name] = _load_session(self.work, name, self.cfg, self.tmp, meta)
         return self.sessions[name]
 
+    def pair(self, a: str, b: str, metas: dict[str, _Meta]) -> tuple[_Session, _Session]:
+        """Both sessions, streamed in parallel when neither is loaded (Parquet decoding and
+        pooling release the GIL)."""
+        missing = [n for n in dict.fromkeys((a, b)) if n not in self.sessions]
+        if len(missing) == 2:
+            with ThreadPoolExecutor(max_workers=2) as pool:
+                jobs = {n: pool.submit(self.get, n, metas[n]) for n in missing}
+                for job in jobs.values():
+                    job.result()
+        return self.get(a, metas[a]), self.get(b, metas[b])
+
     def drop(self, keep: Iterable[str]) -> None:
         keep = set(keep)
         for name in [n for n in self.sessions if n not in keep]:
@@ -941,8 +1111,7 @@ def candidates_for_pair(
     meta_b = meta_a if session_a == session_b else _read_meta(work, session_b, cfg.method)
     with _temp_dir(work) as tmp:
         loaded = _Loaded(work, cfg, Path(tmp))
-        a = loaded.get(session_a, meta_a)
-        b = loaded.get(session_b, meta_b)
+        a, b = loaded.pair(session_a, session_b, {session_a: meta_a, session_b: meta_b})
         _check_compatible(a, b, work)
         table = _pair_table(a, b, cfg, progress)
         loaded.sessions.clear()
@@ -960,8 +1129,8 @@ def prefilter_pairs(
     session_a, session_b = sorted((session_a, session_b))
     with _temp_dir(work) as tmp:
         loaded = _Loaded(work, cfg, Path(tmp))
-        a = loaded.get(session_a, _read_meta(work, session_a, cfg.method))
-        b = loaded.get(session_b, _read_meta(work, session_b, cfg.method))
+        metas = {n: _read_meta(work, n, cfg.method) for n in (session_a, session_b)}
+        a, b = loaded.pair(session_a, session_b, metas)
         ia, ib, gdist = retrieve_pairs(a, b, cfg)
         result = a.keyframes[ia], b.keyframes[ib], gdist
         loaded.sessions.clear()
@@ -1024,15 +1193,15 @@ def run_candidates(
             for i, (a, b, path, key) in enumerate(todo):
                 t0 = time.perf_counter()
                 loaded.drop({x for pair in todo[i:] for x in pair[:2]})
-                sa, sb = loaded.get(a, metas[a]), loaded.get(b, metas[b])
+                sa, sb = loaded.pair(a, b, metas)
+                timings = {"load": time.perf_counter() - t0}
                 _check_compatible(sa, sb, work)
-                table = _pair_table(sa, sb, cfg, progress)
+                table = _pair_table(sa, sb, cfg, progress, timings)
                 _write(table, path, key, cfg.threshold)
                 selected = int(np.count_nonzero(table["selected"].to_numpy(zero_copy_only=False)))
+                seconds = time.perf_counter() - t0
                 results.append(
-                    PairSummary(
-                        a, b, path, table.num_rows, selected, "computed", time.perf_counter() - t0
-                    )
+                    PairSummary(a, b, path, table.num_rows, selected, "computed", seconds, timings)
                 )
             loaded.sessions.clear()
     results.sort(key=lambda r: (r.session_a, r.session_b))
@@ -1054,11 +1223,5 @@ def read_candidates(
         table = read_table("candidates", path)
         tables.append(table.filter(table["selected"]))
     if not tables:
-        return check_table("candidates", pa.Table.from_pylist([], schema=_schema()))
-    return pa.concat_tables(tables).replace_schema_metadata(None).cast(_schema())
-
-
-def _schema() -> pa.Schema:
-    from gmld_logs.tables import table_schema
-
-    return table_schema("candidates")
+        return table_schema("candidates").empty_table()
+    return check_table("candidates", pa.concat_tables(tables))

@@ -7,13 +7,16 @@ import math
 import pytest
 import torch
 
+from gmld_logs.model import transformer
 from gmld_logs.model.interfaces import BackboneOutput
 from gmld_logs.model.keypoints import KeypointDownsampling, knn
 from gmld_logs.model.transformer import (
     GeometricEmbedding,
     GeometricSelfAttention,
     PlaneTransformer,
+    _mahalanobis_planes,
     _sinusoid_into,
+    _triplet_angles,
     keypoint_geometry,
     mahalanobis_sq,
     sinusoidal_embedding,
@@ -298,3 +301,143 @@ def test_transformer_ablation_and_geometry_dependence() -> None:
             full(kp + torch.tensor([0.0, 0.0, 0.5]) * torch.rand(30, 1), feats, cov, nrm), base
         )
         assert off(kp, feats, None, None).shape == (30, 32)
+
+
+# --- lookup tables, chunk buffers and blocked attention ------------------------------------
+
+
+def _exact_twin(emb: GeometricEmbedding) -> GeometricEmbedding:
+    twin = GeometricEmbedding(
+        emb.dim, sin_dim=emb.sin_dim, use_plane=emb.use_plane, lookup_table=False
+    )
+    twin.load_state_dict(emb.state_dict())
+    return twin
+
+
+@pytest.mark.parametrize("use_plane", [True, False])
+@pytest.mark.parametrize("table_size", [1 << 16, 64])
+def test_lookup_embedding_matches_exact_within_bound(use_plane: bool, table_size: int) -> None:
+    torch.manual_seed(1)
+    _, kp, cov, nrm = geometry_inputs(ns=60, seed=2)
+    # a few far keypoints off the plane of the others: long distances, large Mahalanobis ones
+    kp = torch.cat([kp, torch.tensor([[60.0, -5.0, 8.0], [-30.0, 40.0, -6.0]])])
+    cov = torch.cat([cov, cov[:2]])
+    nrm = torch.cat([nrm, nrm[:2]])
+    lut = GeometricEmbedding(32, sin_dim=16, use_plane=use_plane, table_size=table_size)
+    assert lut.lookup_table  # the default
+    exact = _exact_twin(lut)
+    with torch.no_grad():
+        e_lut, e_exact = lut(kp, cov, nrm), exact(kp, cov, nrm)
+    scale = float(e_exact.abs().max())
+    bound = lut.table_error_bound()
+    assert bound <= 1e-3 * scale  # at the default betas and table step
+    err = float((e_lut - e_exact).abs().max())
+    assert err <= bound + 1e-5 * scale
+    assert err > 0  # the tables were used
+
+
+def test_lookup_tail_is_exact() -> None:
+    """Values past a 2-row distance table are computed exactly: same as the exact path up to the
+    (then tiny) interpolation error of the angle terms."""
+    _, kp, cov, nrm = geometry_inputs(ns=30)
+    lut = GeometricEmbedding(16, sin_dim=16, table_size=2, table_step=0.001)
+    with torch.no_grad():
+        e_lut, e_exact = lut(kp, cov, nrm), _exact_twin(lut)(kp, cov, nrm)
+    assert float((e_lut - e_exact).abs().max()) < 1e-4
+
+
+@pytest.mark.parametrize("lookup_table", [True, False])
+@pytest.mark.parametrize("use_checkpoint", [True, False])
+def test_embedding_gradients_reach_projections(lookup_table: bool, use_checkpoint: bool) -> None:
+    torch.manual_seed(0)
+    _, kp, cov, nrm = geometry_inputs(ns=40)
+    emb = GeometricEmbedding(
+        16, sin_dim=16, chunk_pairs=300, lookup_table=lookup_table, use_checkpoint=use_checkpoint
+    )
+    upstream = torch.randn(40, 40, 16, generator=torch.Generator().manual_seed(3))
+    (emb(kp, cov, nrm) * upstream).sum().backward()
+    grads = {}
+    for name, p in emb.named_parameters():
+        assert p.grad is not None and p.grad.abs().sum() > 0, name
+        grads[name] = p.grad
+    if not lookup_table:
+        return
+    exact = _exact_twin(emb)
+    (exact(kp, cov, nrm) * upstream).sum().backward()
+    for name, p in exact.named_parameters():
+        assert p.grad is not None
+        # the tables move values by < 1e-3 of their scale; a channel whose max over the triplet
+        # neighbours flips sends its gradient to another neighbour: a little more for proj_a
+        assert (grads[name] - p.grad).norm() <= 2e-3 * p.grad.norm(), name
+
+
+def test_embedding_out_buffer() -> None:
+    _, kp, cov, nrm = geometry_inputs(ns=20)
+    emb = GeometricEmbedding(8, chunk_pairs=50)
+    with torch.no_grad():
+        ref = emb(kp, cov, nrm)
+        buf = torch.full((20, 20, 8), float("nan"))
+        assert emb(kp, cov, nrm, out=buf) is buf
+        assert torch.equal(buf, ref)
+        with pytest.raises(ValueError, match="out must be"):
+            emb(kp, cov, nrm, out=torch.empty(20, 20, 7))
+    with pytest.raises(ValueError, match="no-grad"):
+        emb(kp, cov, nrm, out=buf)
+
+
+def test_fast_mahalanobis_is_the_reference() -> None:
+    _, kp, cov, _ = geometry_inputs(ns=30)
+    v = kp[:10, None, :] - kp[None, :, :]
+    fast = _mahalanobis_planes(v[..., 0], v[..., 1], v[..., 2], cov[:10], cov, 1e-3)
+    assert torch.equal(fast, mahalanobis_sq(kp[:10], kp, cov[:10], cov))
+    # either sign of the difference
+    neg = _mahalanobis_planes(-v[..., 0], -v[..., 1], -v[..., 2], cov[:10], cov, 1e-3)
+    assert torch.equal(neg, fast)
+
+
+def test_triplet_angles_near_0_and_180_degrees() -> None:
+    """The |a|^2 |b|^2 - (a.b)^2 identity loses precision for (anti)parallel vectors (0.02 degrees
+    here); those take the cross product, so the angles stay within 5e-4 degrees of float64 (the
+    float32 cross product everywhere: 1e-5)."""
+    g = torch.Generator().manual_seed(0)
+    b = torch.randn(4, 2, 3, generator=g) * 10  # ref (c, ka, 3)
+    tilt = torch.tensor([0.0, 1e-5, 1e-3, 0.02, 0.5, 1.0])  # relative offsets
+    a = [b[:, 0] * s + t * torch.randn(4, 3, generator=g) for s in (1.0, -2.0) for t in tilt]
+    a = torch.stack(a, dim=1)  # (c, Ns, 3): near +-b[:, 0]
+    a[:, 0] = 0.0  # j = i: angle 0
+    dx, dy, dz = a.unbind(-1)
+    ang = _triplet_angles(dx, dy, dz, a.square().sum(-1), b)
+    a64, b64 = a.double(), b.double()
+    cross = torch.linalg.cross(a64[:, None], b64[:, :, None].expand(-1, -1, a.shape[1], -1))
+    ref = torch.atan2(cross.norm(dim=-1), torch.einsum("cnd,ckd->ckn", a64, b64))
+    assert (torch.rad2deg(ang.double() - ref)).abs().max() < 5e-4
+    dot = torch.einsum("cnd,ckd->ckn", a, b)
+    identity = torch.atan2(
+        (a.square().sum(-1)[:, None] * b.square().sum(-1)[..., None] - dot**2).clamp(min=0).sqrt(),
+        dot,
+    )
+    assert (torch.rad2deg(identity.double() - ref)).abs().max() > 1e-2  # what it avoids
+    assert torch.equal(ang[:, :, 0], torch.zeros(4, 2))
+
+
+def test_plane_transformer_workspace_follows_the_cloud_size() -> None:
+    _, kp, cov, nrm = geometry_inputs(ns=50)
+    feats = torch.randn(50, 32)
+    m = PlaneTransformer(dim=32, heads=2, layers=2, embed_dim=8).eval()
+    with torch.no_grad():
+        small, big = m(kp[:30], feats[:30], cov[:30], nrm[:30]), m(kp, feats, cov, nrm)
+        assert m._workspace is not None and m._workspace.numel() >= 50 * 50 * 8
+        assert torch.equal(m(kp[:30], feats[:30], cov[:30], nrm[:30]), small)
+        m.release_workspace()
+        assert m._workspace is None
+        assert torch.equal(m(kp, feats, cov, nrm), big)
+    assert torch.allclose(m(kp, feats, cov, nrm), big, atol=1e-5)  # autograd: no workspace
+
+
+def test_attention_blocks_do_not_change_the_result(monkeypatch: pytest.MonkeyPatch) -> None:
+    torch.manual_seed(0)
+    att = GeometricSelfAttention(16, heads=2, embed_dim=8)
+    x, e = torch.randn(30, 16), torch.randn(30, 30, 8)
+    whole = att(x, e)
+    monkeypatch.setattr(transformer, "_ATTENTION_BLOCK", 2 * 30 * 4)  # blocks of 4 query rows
+    assert torch.allclose(att(x, e), whole, atol=1e-6)
