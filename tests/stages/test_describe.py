@@ -85,3 +85,22 @@ def test_fpfh_describer_on_grid_keypoints(work: Path) -> None:
 def test_missing_session_is_a_stage_error(work: Path) -> None:
     with pytest.raises(StageError, match="run `gmld ingest` first"):
         describe_session(work, "nope", CountingDescriber())
+
+
+def test_a_renumbered_keyframe_is_described_again(work: Path, tmp_path: Path) -> None:
+    import shutil
+
+    import pyarrow as pa
+    import pyarrow.compute as pc
+
+    from gmld_logs.tables import read_table, write_table
+
+    copy = tmp_path / "work"
+    shutil.copytree(work, copy)
+    d = CountingDescriber("renumber")
+    assert describe_session(copy, "session_0", d) == (3, 0)
+    path = copy / "keyframes" / "session_0.parquet"
+    table = read_table("keyframes", path)
+    moved = pc.add(table["stamp_ns"], pa.array([0, 1, 0], pa.int64()))
+    write_table("keyframes", table.set_column(2, "stamp_ns", moved), path)
+    assert describe_session(copy, "session_0", d) == (1, 2)  # keyframe 1 is another cloud now
