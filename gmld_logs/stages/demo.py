@@ -26,6 +26,7 @@ DEMO_SIMULATION = SimulateOptions(
     sensor="hdl64",
     seed=7,
     keyframe_spacing_m=6.0,
+    max_keyframes=30,
     overlap_m=80.0,
     workers=2,
 )
