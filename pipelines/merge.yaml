@@ -38,11 +38,14 @@ merge:
     consistency_tau: 1.0  # Length consistency tolerance |d_a - d_b| (m).
     clique_exact_limit: 100  # Max clique: exact search up to this many vertices after pruning.
     min_correspondences: 6  # Fewer consistent correspondences: rejected (svd).
+    coarse_voxel: 1.0  # Voxel of the coarse GICP (m); null: no coarse stage.
+    coarse_max_correspondence_distance: 2.0  # Coarse GICP correspondence distance (m).
+    coarse_min_inlier_ratio: 0.7  # Share of coarse source points with a match below which a candidate is rejected before the fine GICP (calibrate).
     voxel: 0.3  # GICP downsampling voxel (m).
     covariance_neighbors: 20  # Neighbours per point covariance.
     max_correspondence_distance: 1.0  # GICP (m).
     max_iterations: 30  # GICP iterations.
-    num_threads: 1  # small_gicp threads.
+    num_threads: 2  # small_gicp threads.
     max_distance: 5.0  # Farthest keyframes a loop closure may join (m, from the registration): the evaluation's revisit radius.
     min_inlier_ratio: 0.6  # Share of source points with a GICP match (calibrate).
     max_gicp_error: 0.35  # GICP error (0.5 r^T M r) per inlier (calibrate).

@@ -130,7 +130,7 @@ def _draw_sessions(
         )
         ax.add_collection(lines)
     ax.set(title=title, xlabel="x (m)", ylabel="y (m)")
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="box")
     ax.grid(True, alpha=0.3)
 
 
@@ -201,7 +201,7 @@ def plot_error_along_trajectory(
     if scatter is not None:
         fig.colorbar(scatter, ax=ax_map, label=f"error ({unit})")
     ax_map.set(title="top view", xlabel="x (m)", ylabel="y (m)")
-    ax_map.set_aspect("equal", adjustable="datalim")
+    ax_map.set_aspect("equal", adjustable="box")
     ax_line.set(title="along the trajectory", xlabel="travelled (m)", ylabel=f"error ({unit})")
     ax_line.grid(True, alpha=0.3)
     if names:

@@ -18,15 +18,18 @@ from gmld_logs.stages.evaluate import EvalSummary, evaluate
 from gmld_logs.stages.merge import MergeSummary, Progress, run_merge
 from gmld_logs.stages.merge_config import MergeConfig
 
+#: Seed 39 (never trained on) gives the shortest procedural drive of seeds 0-59 (874 m, since the
+#: route runs until it has revisited streets); three sessions with a keyframe every 10 m hold
+#: 34 + 39 + 34 keyframes, and every session pair has 10-14 keyframe pairs within 5 m (checked by
+#: ``tests/test_demo.py``). Whole sessions, never truncated: a cut session loses its overlaps.
 DEMO_SIMULATION = SimulateOptions(
     world="urban",
     trajectory="procedural",
-    procedural_length_m=330.0,
+    procedural_length_m=300.0,
     sessions=3,
     sensor="hdl64",
-    seed=7,
-    keyframe_spacing_m=6.0,
-    max_keyframes=30,
+    seed=39,
+    keyframe_spacing_m=10.0,
     overlap_m=80.0,
     workers=2,
 )

@@ -673,9 +673,8 @@ def _register_chunk(
     import torch
 
     from gmld_logs.baselines.fpfh_ransac import fpfh_ransac
-    from gmld_logs.geometry.gicp import preprocess
     from gmld_logs.model.registration import register_from_descriptors
-    from gmld_logs.stages.verify import register_candidate
+    from gmld_logs.stages.verify import prepare_cloud, register_candidate
 
     cfg = merge_verify_config(work.parent)
     need: dict[str, set[int]] = {}
@@ -687,7 +686,7 @@ def _register_chunk(
 
     def gicp_cloud(s: str, k: int) -> Any:
         if (s, k) not in gicp_clouds:
-            gicp_clouds[s, k] = preprocess(clouds[s][k], cfg.voxel, cfg.covariance_neighbors)
+            gicp_clouds[s, k] = prepare_cloud(clouds[s][k], cfg)
         return gicp_clouds[s, k]
 
     nan = np.full((4, 4), np.nan)

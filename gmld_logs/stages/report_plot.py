@@ -187,7 +187,7 @@ def plot_report(
         ys = np.stack([seg[:, 0, 1], seg[:, 1, 1], np.full(len(seg), np.nan)], 1).reshape(-1)
         ax.plot(xs, ys, color=LOOP_COLOR, linewidth=0.8, label=f"{len(seg)} loop closures")
     _frame_on_trajectories(ax, sessions, pts)
-    ax.set_aspect("equal", adjustable="datalim")
+    ax.set_aspect("equal", adjustable="box")
     ax.set_xlabel("x in map [m]")
     ax.set_ylabel("y in map [m]")
     n_conn = sum(1 for s in sessions if s.connected)

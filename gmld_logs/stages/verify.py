@@ -8,10 +8,15 @@ Per selected candidate (keyframe a of session A, keyframe b of session B):
    today's descriptors), ``none`` keeps all s (the paper's plain SVD);
 3. Kabsch SVD on them -> ``T_a_b_svd`` (reason ``svd`` when fewer than ``min_correspondences``
    or degenerate);
-4. GICP (small_gicp, target = cloud a, source = cloud b) from ``T_a_b_svd`` -> ``T_a_b``
-   (``gicp_failed``: non-finite, no inliers or out of iterations), then the thresholds
-   ``min_inlier_ratio`` (``inlier_ratio``) and ``max_gicp_error`` (``gicp_error``);
-5. PCM over the survivors of one session pair: consistency through both sessions' odometry,
+4. a coarse GICP (``coarse_voxel`` clouds, ``coarse_max_correspondence_distance``) from
+   ``T_a_b_svd`` rejects the hopeless cheaply: out of iterations (``gicp_failed``), farther
+   than ``max_distance`` plus that correspondence distance (``distance``) or fewer than
+   ``coarse_min_inlier_ratio`` inliers (``inlier_ratio``); ``coarse_voxel: null`` skips it;
+5. GICP (small_gicp, target = cloud a, source = cloud b, ``voxel`` clouds) from the coarse
+   pose -> ``T_a_b`` (``gicp_failed``: non-finite, no inliers or out of iterations), then
+   ``max_distance`` (``distance``), ``min_inlier_ratio`` (``inlier_ratio``) and
+   ``max_gicp_error`` (``gicp_error``);
+6. PCM over the survivors of one session pair: consistency through both sessions' odometry,
    maximum clique; the others get ``consistency``. Survivors of the clique are ``accepted``.
 
 Reads ``WORK/candidates/<a>__<b>-<method>.parquet``, ``WORK/keyframes/<session>.parquet`` and
@@ -42,7 +47,13 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from gmld_logs.errors import StageError
 from gmld_logs.geometry import consistency as cons
-from gmld_logs.geometry.gicp import GicpCloud, gicp_align, information_from_hessian, preprocess
+from gmld_logs.geometry.gicp import (
+    GicpCloud,
+    GicpResult,
+    gicp_align,
+    information_from_hessian,
+    preprocess,
+)
 from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
 from gmld_logs.tables import (
     atomic_path,
@@ -67,7 +78,7 @@ REASONS = (
     "gicp_error",
     "consistency",
 )
-_KEY_VERSION = "verify/1"
+_KEY_VERSION = "verify/2"
 _V = TypeVar("_V")
 
 
@@ -99,11 +110,24 @@ class VerifyConfig(BaseModel):
     min_correspondences: int = Field(
         6, ge=3, description="Fewer consistent correspondences: rejected (svd)."
     )
+    coarse_voxel: float | None = Field(
+        1.0, gt=0, description="Voxel of the coarse GICP (m); null: no coarse stage."
+    )
+    coarse_max_correspondence_distance: float = Field(
+        2.0, gt=0, description="Coarse GICP correspondence distance (m)."
+    )
+    coarse_min_inlier_ratio: float = Field(
+        0.7,
+        ge=0,
+        le=1,
+        description="Share of coarse source points with a match below which a candidate is "
+        "rejected before the fine GICP (calibrate).",
+    )
     voxel: float = Field(0.3, gt=0, description="GICP downsampling voxel (m).")
     covariance_neighbors: int = Field(20, ge=5, description="Neighbours per point covariance.")
     max_correspondence_distance: float = Field(1.0, gt=0, description="GICP (m).")
     max_iterations: int = Field(30, ge=1, description="GICP iterations.")
-    num_threads: int = Field(1, ge=1, description="small_gicp threads.")
+    num_threads: int = Field(2, ge=1, description="small_gicp threads.")
     max_distance: float = Field(
         5.0,
         gt=0,
@@ -142,6 +166,25 @@ class VerifyConfig(BaseModel):
         )
 
 
+@dataclass(frozen=True)
+class CandidateCloud:
+    """A keyframe cloud preprocessed for the fine GICP and, optionally, the coarse one."""
+
+    fine: GicpCloud
+    coarse: GicpCloud | None = None
+
+
+def prepare_cloud(points: NDArray[np.floating], cfg: VerifyConfig) -> CandidateCloud:
+    """Both GICP clouds of one keyframe as ``cfg`` asks for them."""
+    fine = preprocess(points, cfg.voxel, cfg.covariance_neighbors, cfg.num_threads)
+    coarse = (
+        preprocess(points, cfg.coarse_voxel, cfg.covariance_neighbors, cfg.num_threads)
+        if cfg.coarse_voxel is not None
+        else None
+    )
+    return CandidateCloud(fine, coarse)
+
+
 @dataclass
 class SessionInputs:
     """What verify needs of one session: odometry poses, descriptions, preprocessed clouds."""
@@ -151,7 +194,7 @@ class SessionInputs:
     T_odom_sensor: F64  # (n, 4, 4)
     path_m: F64  # (n,) distance travelled along the keyframes
     descriptions: Mapping[int, KeyframeDescription]
-    clouds: Mapping[int, GicpCloud]
+    clouds: Mapping[int, CandidateCloud]
 
     def rows(self, keyframes: Iterable[int]) -> NDArray[np.int64]:
         """Row of every keyframe in ``keyframes``/``T_odom_sensor``/``path_m``."""
@@ -238,19 +281,36 @@ def coarse_pose(src: F64, dst: F64, cfg: VerifyConfig) -> tuple[F64 | None, int]
 def register_candidate(
     desc_a: KeyframeDescription,
     desc_b: KeyframeDescription,
-    cloud_a: GicpCloud,
-    cloud_b: GicpCloud,
+    cloud_a: CandidateCloud,
+    cloud_b: CandidateCloud,
     cfg: VerifyConfig,
 ) -> Registration:
-    """SVD then GICP of one candidate, with its per-candidate verdict."""
+    """SVD, coarse GICP, then GICP of one candidate, with its per-candidate verdict."""
     src, dst = best_correspondences(desc_a, desc_b, cfg.s)
     T_svd, used = coarse_pose(src, dst, cfg)
     if T_svd is None:
         return Registration(used, _NAN4, _NAN4, np.nan, np.nan, _NAN6, "svd")
+    T_init = T_svd
+    if cloud_a.coarse is not None and cloud_b.coarse is not None:
+        rough = gicp_align(
+            cloud_a.coarse,
+            cloud_b.coarse,
+            T_svd,
+            max_correspondence_distance=cfg.coarse_max_correspondence_distance,
+            max_iterations=cfg.max_iterations,
+            num_threads=cfg.num_threads,
+        )
+        reason = _coarse_verdict(rough, cfg)
+        if reason is not None:
+            T_rough = rough.T_target_source if np.isfinite(rough.T_target_source).all() else _NAN4
+            return Registration(
+                used, T_svd, T_rough, rough.error_per_inlier, rough.inlier_ratio, _NAN6, reason
+            )
+        T_init = rough.T_target_source
     res = gicp_align(
-        cloud_a,
-        cloud_b,
-        T_svd,
+        cloud_a.fine,
+        cloud_b.fine,
+        T_init,
         max_correspondence_distance=cfg.max_correspondence_distance,
         max_iterations=cfg.max_iterations,
         num_threads=cfg.num_threads,
@@ -278,6 +338,20 @@ def register_candidate(
         info,
         reason,
     )
+
+
+def _coarse_verdict(rough: GicpResult, cfg: VerifyConfig) -> str | None:
+    """Why the coarse GICP rejects a candidate (None: go on to the fine GICP)."""
+    T = rough.T_target_source
+    finite = bool(np.isfinite(T).all() and np.isfinite(rough.error))
+    out_of_iterations = not rough.converged and rough.iterations >= cfg.max_iterations - 1
+    if not finite or rough.num_inliers == 0 or out_of_iterations:
+        return "gicp_failed"
+    if float(np.linalg.norm(T[:3, 3])) > cfg.max_distance + cfg.coarse_max_correspondence_distance:
+        return "distance"
+    if rough.inlier_ratio < cfg.coarse_min_inlier_ratio:
+        return "inlier_ratio"
+    return None
 
 
 # --------------------------------------------------------------------------- per pair
@@ -438,16 +512,14 @@ def load_session_inputs(
         )
     wanted = set(needed)
     descriptions = {k: d for k, d in read_descriptions(desc_path) if k in wanted}
-    clouds: dict[int, GicpCloud] = {}
+    clouds: dict[int, CandidateCloud] = {}
     if needed:
         path = _keyframes_path(work, session)
         table = pq.read_table(
             path, columns=["keyframe", "points"], filters=[("keyframe", "in", needed)]
         )
         for k, pts in zip(table["keyframe"].to_pylist(), table["points"], strict=True):
-            clouds[int(k)] = preprocess(
-                points_of(pts), cfg.voxel, cfg.covariance_neighbors, cfg.num_threads
-            )
+            clouds[int(k)] = prepare_cloud(points_of(pts), cfg)
     return SessionInputs(session, kf, T, path_m, descriptions, clouds)
 
 

@@ -310,3 +310,32 @@ def test_intra_session_pairs(tmp_path: Path, scene: Scene) -> None:
     out = read_table("verification", verification_path(work, "A", "A", METHOD))
     assert out["keyframe_b"].to_pylist() == [1, 2]
     assert not any(out["accepted"].to_pylist())  # unrelated descriptors: nothing to find
+
+
+def test_coarse_stage_keeps_the_fine_result(scene: Scene) -> None:
+    """The coarse GICP only rejects early: accepted poses equal those of the fine-only path."""
+    cands = read_table("candidates", candidates_path(scene.work, "A", "B", METHOD))
+    fates = {}
+    for coarse in (1.0, None):
+        cfg = VerifyConfig(coarse_voxel=coarse, pcm=False)
+        a = load_session_inputs(scene.work, "A", METHOD, range(4), cfg)
+        b = load_session_inputs(scene.work, "B", METHOD, range(5), cfg)
+        out = verify_pair(a, b, cands, cfg)
+        fates[coarse] = (out["reason"].to_pylist(), matrices_from_column(out["T_a_b"]))
+    (with_coarse, T_c), (fine_only, T_f) = fates[1.0], fates[None]
+    assert with_coarse.count("accepted") == fine_only.count("accepted") == 4
+    for i, reason in enumerate(fine_only):
+        if reason == "accepted":
+            assert with_coarse[i] == "accepted"
+            dt, dr = _errors(T_c[i], T_f[i])
+            assert dt < 0.01 and dr < 0.05
+
+
+def test_coarse_stage_rejects_a_hopeless_start(scene: Scene) -> None:
+    """A candidate the coarse GICP cannot align is rejected before the fine GICP runs."""
+    cfg = VerifyConfig(coarse_min_inlier_ratio=1.0)  # nothing passes the coarse gate
+    summary = run_verify(scene.work, ["A", "B"], cfg.model_copy(update={"pcm": False}), METHOD)
+    assert summary.accepted == 0
+    out = read_table("verification", verification_path(scene.work, "A", "B", METHOD))
+    assert set(out["reason"].to_pylist()) <= {"svd", "gicp_failed", "distance", "inlier_ratio"}
+    assert "inlier_ratio" in out["reason"].to_pylist()
