@@ -96,7 +96,7 @@ def test_report_without_runs_names_every_case(bench: ModuleType) -> None:
 def test_report_rows_come_from_the_records(bench: ModuleType) -> None:
     _fake_run(bench)
     text = bench.report()
-    assert "| balm | 1 / 2 | 4 (0) | 0.125 | 0.050 | **0.071** |" in text
+    assert "| balm | 1 / 2 | - | 4 (0) | 0.125 | 0.050 | **0.071** |" in text
     assert "abc1234" in text and "test machine, 2 cores" in text
     assert "1.7 %" in text  # registration recall of the plain SVD
     assert "| balm | 177 | - | 120.5 |" in text  # keyframes, ingest missing, describe

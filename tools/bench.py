@@ -24,6 +24,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import math
 import os
 import platform
 import shlex
@@ -60,6 +61,8 @@ class Case:
     simulate: tuple[tuple[str, ...], ...] = ()  # gmld simulate argument lists
     links: tuple[tuple[str, str], ...] = ()  # (link, target) made after simulating
     demo: bool = False  # run `gmld demo` (simulate + merge + eval in one command) instead
+    model: str | None = None  # weights for `gmld merge --model` (ablations)
+    needs: str | None = None  # what to run first when the logs are missing
 
     def paths(self) -> list[Path]:
         return [ROOT / log for log in self.logs]
@@ -72,6 +75,8 @@ def _sessions(root: str, n: int) -> tuple[str, ...]:
 BALM = "../shared/data/balm_realworld"
 KITTI = "data/bench/kitti00-urban"
 ALIAS = "data/bench/aliasing"
+DEMO_LOGS = "runs/bench/demo/logs"
+ABLATIONS = "runs/ablation-weights"
 CASES: dict[str, Case] = {
     c.name: c
     for c in (
@@ -94,6 +99,21 @@ CASES: dict[str, Case] = {
             (),
             "",
             demo=True,
+        ),
+        *(
+            Case(
+                f"demo-{variant}",
+                f"The demo's logs, merged with the {what} ablation ({ABLATIONS}/{variant}, "
+                "trained like the shipped weights)",
+                _sessions(DEMO_LOGS, 3),
+                f"{DEMO_LOGS}/ground_truth/ground_truth.parquet",
+                model=f"{ABLATIONS}/{variant}/gmld-{variant}.pt",
+                needs="`tools/bench.py run demo` and the ablation training "
+                f"(`gmld train --config pipelines/train-ablation-{variant}.yaml --steps 250`, "
+                f"then `tools/export_weights.py runs/ablation-{variant} --out "
+                f"{ABLATIONS}/{variant}/gmld-{variant}.pt`)",
+            )
+            for variant, what in (("nokp", "without-keypoints"), ("noplane", "without-plane"))
         ),
         Case(
             "balm",
@@ -119,7 +139,7 @@ CASES: dict[str, Case] = {
             "disjoint",
             "Sessions that do not overlap (a suburban and an urban world)",
             ("data/bench/disjoint/suburban.mcap", "data/bench/disjoint/urban.mcap"),
-            "data/bench/disjoint-a/ground_truth/ground_truth.parquet",
+            "",  # two worlds, two unrelated truths: only the connectivity is checked
             "pipelines/bench/small.yaml",
             simulate=(
                 (
@@ -218,11 +238,14 @@ def display(argv: Sequence[str]) -> str:
 # --------------------------------------------------------------------------- run
 def make_logs(case: Case, log: Path) -> list[dict[str, Any]]:
     """Simulate the case's logs when any is missing; the commands that ran."""
+    if case.model is not None and not (ROOT / case.model).is_file():
+        raise SystemExit(f"bench.py: {case.name}: {case.model} is missing; first run {case.needs}")
     if case.demo or all(p.exists() for p in case.paths()):
         return []
     if not case.simulate:
         missing = next(p for p in case.paths() if not p.exists())
-        raise SystemExit(f"bench.py: {case.name}: {missing} is missing and cannot be simulated")
+        first = f"; first run {case.needs}" if case.needs else " and cannot be simulated"
+        raise SystemExit(f"bench.py: {case.name}: {missing} is missing{first}")
     ran = []
     for args in case.simulate:
         record = timed([gmld(), "simulate", *args], log)
@@ -248,9 +271,13 @@ def run_case(case: Case, reuse: bool, baselines: bool) -> None:
     merge = [gmld(), "merge", *case.logs, "-o", str(out.relative_to(ROOT))]
     if case.config:
         merge += ["--config", case.config]
+    if case.model:
+        merge += ["--model", case.model]
     evaluate = [gmld(), "eval", str(out.relative_to(ROOT)), "--truth", case.truth]
     evaluate += ["--max-pairs", str(case.max_pairs)] + (["--baselines"] if baselines else [])
-    todo = [[gmld(), "demo", "-o", str(out.relative_to(ROOT))]] if case.demo else [merge, evaluate]
+    todo = [merge, evaluate] if case.truth else [merge]  # no truth: nothing to evaluate
+    if case.demo:
+        todo = [[gmld(), "demo", "-o", str(out.relative_to(ROOT))]]
     started = dt.datetime.now(dt.timezone.utc).isoformat(timespec="seconds")
     commands = []
     for argv in todo:
@@ -303,8 +330,10 @@ class Metrics:
 
 
 def fmt(value: float | None, digits: int = 3, unit: str = "") -> str:
-    if value is None:
+    if value is None or math.isnan(value):
         return "-"
+    if value != 0 and abs(value) < 10**-digits:
+        return f"{value:.1e}{unit}"
     return f"{value:.{digits}f}{unit}"
 
 
@@ -352,9 +381,10 @@ def provenance(runs: Sequence[Run]) -> list[str]:
 
 def table_ate(runs: Sequence[Run]) -> list[str]:
     lines = [
-        "| case | sessions connected | loop closures accepted (farther than 5 m in the truth) "
+        "| case | sessions connected | sessions with a revisit in the truth "
+        "| loop closures accepted (farther than 5 m in the truth) "
         "| best single-session odometry | merged, without scan-matching factors | merged (GMLD) |",
-        "|---|---|---|---|---|---|",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in runs:
         connected = r.merge.sessions("optimize", "connected")
@@ -363,8 +393,11 @@ def table_ate(runs: Sequence[Run]) -> list[str]:
         best = min(odo.values()) if odo else None
         lc = r.ev.get("eval", "loop_closures")
         false = r.ev.get("eval", "loop_closures_false")
+        positives = r.ev.sessions("eval", "pr_positives")
+        revisits = f"{sum(1 for v in positives.values() if v > 0)}" if positives else "-"
         lines.append(
-            f"| {r.label} | {n_conn} / {len(connected)} | {fmt(lc, 0)} ({fmt(false, 0)}) | "
+            f"| {r.label} | {n_conn} / {len(connected)} | {revisits} | "
+            f"{fmt(lc, 0)} ({fmt(false, 0)}) | "
             f"{fmt(best)} | {fmt(r.ev.get('eval', 'ate_rmse/without_scan_matching'))} | "
             f"**{fmt(r.ev.get('eval', 'ate_rmse'))}** |"
         )
@@ -418,6 +451,34 @@ def table_registration(runs: Sequence[Run]) -> list[str]:
     return lines
 
 
+ABLATION_ROWS = (
+    ("F1-max", "pr_f1_max", fmt),
+    ("AP", "pr_ap", fmt),
+    ("registration recall, SVD (descriptors only)", "reg_recall/svd", pct),
+    ("registration recall, clique SVD (descriptors only)", "reg_recall/svd_clique", pct),
+    ("TE mean, clique SVD (m)", "reg_te_mean/svd_clique", fmt),
+    ("RE mean, clique SVD (deg)", "reg_re_mean/svd_clique", fmt),
+    ("loop closures accepted", "loop_closures", lambda v: fmt(v, 0)),
+    ("merged ATE RMSE (m)", "ate_rmse", fmt),
+)
+
+
+def table_ablations(runs: Sequence[Run]) -> list[str]:
+    by_name = {r.case.name: r for r in runs}
+    columns = [
+        ("without keypoints", by_name.get("demo-nokp")),
+        ("without plane embedding", by_name.get("demo-noplane")),
+        ("GMLD (shipped)", by_name.get("demo")),
+    ]
+    if all(r is None for _, r in columns[:2]):
+        return ["(no ablation run yet: see the cases not run above)"]
+    lines = ["| demo logs | " + " | ".join(n for n, _ in columns) + " |", "|---|---|---|---|"]
+    for label, metric, show in ABLATION_ROWS:
+        cells = [show(r.ev.get("eval", metric)) if r else "not run" for _, r in columns]
+        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+    return lines
+
+
 STAGES = ("ingest", "describe", "candidates", "verify", "optimize", "export")
 
 
@@ -431,7 +492,9 @@ def table_time(runs: Sequence[Run]) -> list[str]:
         keyframes = sum(r.merge.sessions("ingest", "keyframes").values())
         cmds = r.meta["commands"]
         merge_cmd = cmds[0]  # type: ignore[index]
-        eval_s = f"{cmds[1]['seconds']:.0f}" if len(cmds) > 1 else "in merge wall"  # type: ignore[arg-type, index]
+        eval_s = "in merge wall" if r.case.demo else "-"
+        if len(cmds) > 1:  # type: ignore[arg-type]
+            eval_s = f"{cmds[1]['seconds']:.0f}"  # type: ignore[index]
         cells = " | ".join(fmt(r.merge.get(s, "seconds"), 1) for s in STAGES)
         lines.append(
             f"| {r.label} | {keyframes:.0f} | {cells} | {merge_cmd['seconds']:.0f} | "
@@ -478,7 +541,8 @@ def report() -> str:
         "",
         "Without scan-matching factors is the paper's ablation of those factors (the first "
         "optimisation of the same run). The odometry column is the best single session's own "
-        "ATE.",
+        "ATE. A session with a revisit has a keyframe within 5 m of another session's keyframe "
+        "in the ground truth: only those can be connected.",
         "",
     ]
     out += [
@@ -493,9 +557,10 @@ def report() -> str:
         "### Table IV shape: ablations",
         "",
         '- Without scan-matching cost factors: the "without" column of Table I.',
-        "- Without keypoints, without the plane embedding: the model has both switches "
-        "(`gmld train` configuration), but no ablation weights have been trained yet, so there "
-        "are no figures.",
+        "- Without keypoints, without the plane embedding: the same merge of the demo's logs "
+        "with weights trained like the shipped ones but with the switch off:",
+        "",
+        *table_ablations(runs),
         "",
     ]
     out += ["### Verification: every candidate's fate", "", *verification_reasons(runs), ""]

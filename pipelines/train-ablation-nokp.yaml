@@ -1,0 +1,39 @@
+# `gmld train --config pipelines/train.yaml`: the default CPU configuration (2 cores, a few hours).
+# Smaller than the paper's model: backbone width 16 (paper-size: 64), neighbour limits 32,
+# clouds cropped to 40 m and at most 12k points during training. Learning rate 3e-4 decayed
+# exponentially by 0.95 every 1000 steps (the paper's "5e-5 decayed by 0.05 every 7 steps" is
+# ambiguous; a higher rate suits this short CPU schedule).
+train:
+  model:
+    voxel: 0.3
+    num_stages: 4
+    init_dim: 16
+    dense_dim: 64
+    neighbor_limits: [32, 32, 32, 32]
+    keypoint_k: 64
+    keypoint_dilation: 2
+    descriptor_dim: 256
+    heads: 4
+    layers: 3
+    use_keypoints: false
+    use_plane: true
+  train_data: [data/train/urban-1, data/train/urban-2, data/train/suburban-3, data/train/forest-4]
+  val_data: [data/val]
+  out: runs/ablation-nokp
+  init_from: null
+  seed: 0
+  steps: 20000
+  lr: 0.0003
+  lr_decay: 0.95
+  lr_decay_every: 1000
+  pair_max_distance: 10.0
+  pair_min_overlap: 0.3
+  crop_radius: 40.0
+  max_points: 12000
+  positive_radius: 2.4
+  overlap_threshold: 0.3
+  num_correspondences: 256
+  checkpoint_every: 50
+  transform_warmup_steps: 2000
+  val_every: 250
+  val_pairs: 30
