@@ -22,7 +22,7 @@ merge:
     method: gmld  # Descriptor method (gmld or fpfh).
     s: 256  # Smallest descriptor distances averaged.
     threshold: 0.5  # Inter-scan distance below which a pair can be a candidate.
-    prefilter: global  # global: top_k by pooled descriptors; exhaustive: every pair.
+    prefilter: scan_context  # scan_context: top_k by Scan Context ring keys of the clouds; global: top_k by pooled local descriptors; exhaustive: every pair.
     pooling: gem  # Global descriptor: mean, gem (sign-split GeM p=3) or mean_max.
     top_k: 10  # Keyframes retrieved per keyframe and direction.
     intra_session: false  # Also pairs within each session.

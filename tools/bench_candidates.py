@@ -297,7 +297,7 @@ def synthetic_mode(args: argparse.Namespace) -> None:
         planted = write_synthetic(work, n)
         gen = time.perf_counter() - t0
         for top_k in args.top_k:
-            cfg = CandidatesConfig(threshold=args.threshold, top_k=top_k)
+            cfg = CandidatesConfig(threshold=args.threshold, prefilter="global", top_k=top_k)
             t0, c0 = time.perf_counter(), _cpu_seconds()
             summary = run_candidates(work, ["sa", "sb"], cfg)
             stage, cpu = time.perf_counter() - t0, _cpu_seconds() - c0

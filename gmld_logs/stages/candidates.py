@@ -58,7 +58,14 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from gmld_logs.errors import OutputError, SchemaError, StageError
 from gmld_logs.stages.describe import descriptors_path
-from gmld_logs.tables import atomic_path, check_table, read_table, table_schema, writer_options
+from gmld_logs.tables import (
+    atomic_path,
+    check_table,
+    points_of,
+    read_table,
+    table_schema,
+    writer_options,
+)
 
 #: ``progress(label, done, total)``: keyframe pairs scored so far for the session pair ``label``.
 Progress = Callable[[str, int, int], None]
@@ -90,7 +97,15 @@ class CandidatesConfig(BaseModel):
     keyframes, shipped weights gmld-cpu.pt): true pairs (< 5 m) median 0.50, other pairs median
     0.58 and 1 % quantile 0.20, so the shipped model cannot be calibrated: it does not separate.
 
-    ``pooling`` (global descriptor of the prefilter): on the same data ``gem`` kept the
+    ``prefilter``: which keyframe pairs get the exact score. ``scan_context`` retrieves by the
+    ring keys of Scan Context (Kim and Kim 2018: mean height per range ring, rotation
+    invariant) computed from the keyframe clouds; on the simulated KITTI 00 benchmark (4
+    sessions, 82 keyframe/session queries with a true match, shipped weights) its top 10 held
+    a true match for 95 % of them and the exact re-ranking put one first for 32 %, against
+    17 % for the exhaustive search and 12 % for ``global`` (the pooled-descriptor prefilter
+    of session 2): the pooled learned descriptors are weaker than the clouds' ring keys.
+
+    ``pooling`` (global descriptor of the ``global`` prefilter): on the same data ``gem`` kept the
     exhaustive best match of 98.3 % of session_a keyframes at ``top_k`` 10 (``mean`` 97.5 %,
     ``mean_max`` 97.5 %; all 100 % at 20); measure larger sessions with
     ``tools/bench_candidates.py --work WORK``.
@@ -103,8 +118,10 @@ class CandidatesConfig(BaseModel):
     threshold: float = Field(
         0.5, gt=0, description="Inter-scan distance below which a pair can be a candidate."
     )
-    prefilter: Literal["global", "exhaustive"] = Field(
-        "global", description="global: top_k by pooled descriptors; exhaustive: every pair."
+    prefilter: Literal["scan_context", "global", "exhaustive"] = Field(
+        "scan_context",
+        description="scan_context: top_k by Scan Context ring keys of the clouds; global: "
+        "top_k by pooled local descriptors; exhaustive: every pair.",
     )
     pooling: Pooling = Field(
         "gem", description="Global descriptor: mean, gem (sign-split GeM p=3) or mean_max."
@@ -218,7 +235,7 @@ def _read_meta(work: Path, session: str, method: str) -> _Meta:
     try:
         table = pq.read_table(path, columns=["keyframe", "model_id", "num_keypoints"])
     except (OSError, pa.ArrowInvalid, KeyError) as err:
-        raise SchemaError(f"{path}: cannot read descriptors ({err})") from err
+        raise SchemaError(f"{path}: cannot read ({err}); run `gmld merge` again") from err
     models = sorted(set(table["model_id"].to_pylist()))
     if len(models) > 1:
         raise StageError(
@@ -332,18 +349,46 @@ def _load_session(
             counts.append(n)
     dim = dims.pop() if dims else 1
     count = np.concatenate(counts) if counts else np.zeros(0, np.int64)
+    kf = np.concatenate(keyframes) if keyframes else np.zeros(0, np.int64)
+    global_desc = torch.from_numpy(np.stack(pooled)) if pooled else torch.zeros(0, 1)
+    if cfg.prefilter == "scan_context":
+        global_desc = torch.from_numpy(ring_keys(work, session, kf))
     return _Session(
         name=session,
         meta=meta,
         dim=dim,
-        keyframes=np.concatenate(keyframes) if keyframes else np.zeros(0, np.int64),
+        keyframes=kf,
         counts=count,
         starts=np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64),
-        global_desc=torch.from_numpy(np.stack(pooled)) if pooled else torch.zeros(0, 1),
+        global_desc=global_desc,
         raw_path=raw_path,
         max_norm=max_norm,
         norm_dev=norm_dev,
     )
+
+
+def ring_keys(work: Path, session: str, keyframes: NDArray[np.int64]) -> NDArray[np.float32]:
+    """Scan Context ring keys ``(N, rings)`` of ``keyframes`` (in that order) from their clouds."""
+    from gmld_logs.baselines.scan_context import ScanContext
+
+    path = work / "keyframes" / f"{session}.parquet"
+    if not path.is_file():
+        raise StageError(f"{path}: no such keyframes table; run `gmld ingest` first")
+    sc = ScanContext()
+    found: dict[int, NDArray[np.float64]] = {}
+    for batch in _batches(path, ["keyframe", "points"]):
+        for k, pts in zip(batch["keyframe"].to_pylist(), batch["points"], strict=True):
+            found[int(k)] = sc.describe(points_of(pts))[1]
+    missing = [int(k) for k in keyframes if int(k) not in found]
+    if missing:
+        raise StageError(
+            f"{path}: keyframe {missing[0]} has descriptors but no cloud; run `gmld merge` again "
+            "(ingest and describe are out of step)"
+        )
+    out = np.zeros((len(keyframes), sc.rings), np.float32)
+    for i, k in enumerate(keyframes.tolist()):
+        out[i] = found[int(k)]
+    return out
 
 
 def _batches(path: Path, columns: list[str]) -> Iterator[pa.RecordBatch]:
@@ -354,7 +399,7 @@ def _batches(path: Path, columns: list[str]) -> Iterator[pa.RecordBatch]:
         reader = pq.ParquetFile(path, pre_buffer=False, buffer_size=1 << 20)
         yield from reader.iter_batches(batch_size=16, columns=columns)
     except (OSError, pa.ArrowInvalid, KeyError) as err:
-        raise SchemaError(f"{path}: cannot read descriptors ({err})") from err
+        raise SchemaError(f"{path}: cannot read ({err}); run `gmld merge` again") from err
 
 
 def _check_compatible(a: _Session, b: _Session, work: Path) -> None:

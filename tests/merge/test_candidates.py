@@ -16,6 +16,7 @@ from gmld_logs.stages.candidates import (
     CandidatesConfig,
     candidates_for_pair,
     candidates_path,
+    prefilter_pairs,
     read_candidates,
     run_candidates,
     select_candidates,
@@ -113,7 +114,9 @@ def distances(table: pa.Table) -> dict[tuple[int, int], float]:
     return dict(zip(keys, table["inter_scan_distance"].to_pylist(), strict=True))
 
 
-CFG = CandidatesConfig(s=64, threshold=0.8, top_k=2, batch_pairs=3, block_keyframes=3)
+CFG = CandidatesConfig(
+    s=64, threshold=0.8, prefilter="global", top_k=2, batch_pairs=3, block_keyframes=3
+)
 
 
 def test_planted_matches_are_found_and_selected(planted: tuple[Path, list, list]) -> None:
@@ -305,3 +308,60 @@ def test_sessions_by_different_models_are_refused(planted: tuple[Path, list, lis
     write_descriptors(work, "sc", a[:2], model_id="m2")
     with pytest.raises(StageError, match="one model"):
         run_candidates(work, ["sa", "sc"], CFG)
+
+
+def _scene(rng: np.random.Generator, n_boxes: int = 25) -> NDArray[np.float32]:
+    """A LiDAR-like cloud: ground plus boxes of random heights around the sensor."""
+    ground = np.c_[rng.uniform(-60, 60, (4000, 2)), np.full(4000, -1.7)]
+    boxes = []
+    for _ in range(n_boxes):
+        c, h = rng.uniform(-50, 50, 2), rng.uniform(1, 15)
+        boxes.append(np.c_[c + rng.uniform(-3, 3, (300, 2)), rng.uniform(-1.7, h, 300)])
+    return np.concatenate([ground, *boxes]).astype(np.float32)
+
+
+def _write_clouds(work: Path, session: str, clouds: list[NDArray[np.float32]]) -> None:
+    n = len(clouds)
+    eye = np.tile(np.eye(4).reshape(-1), (n, 1))
+    table = pa.table(
+        {
+            "session": [session] * n,
+            "keyframe": pa.array(range(n), pa.int32()),
+            "stamp_ns": pa.array([10**9 * (k + 1) for k in range(n)], pa.int64()),
+            "sensor_frame": ["lidar"] * n,
+            "T_odom_sensor": pa.array(list(eye), pa.list_(pa.float64(), 16)),
+            "num_points": pa.array([len(c) for c in clouds], pa.int32()),
+            "points": points_column(clouds),
+            "intensity": pa.nulls(n, pa.list_(pa.float32())),
+        }
+    )
+    write_table("keyframes", table, work / "keyframes" / f"{session}.parquet")
+
+
+def test_scan_context_prefilter_retrieves_by_the_clouds(
+    planted: tuple[Path, list[Desc], list[Desc]],
+) -> None:
+    """Planted revisits share a (yawed) cloud: the ring-key prefilter retrieves them first."""
+    work, _, _ = planted
+    rng = np.random.default_rng(3)
+    clouds_a = [_scene(rng) for _ in range(8)]
+    clouds_b = [_scene(rng) for _ in range(7)]
+    for i, j in PLANTED:
+        c, s = np.cos(1.1), np.sin(1.1)
+        clouds_b[j] = clouds_a[i] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32).T
+    _write_clouds(work, "sa", clouds_a)
+    _write_clouds(work, "sb", clouds_b)
+    cfg = CFG.model_copy(update={"prefilter": "scan_context", "top_k": 1})
+    ka, kb, _ = prefilter_pairs(work, "sa", "sb", cfg)
+    assert set(zip(ka.tolist(), kb.tolist(), strict=True)) >= PLANTED
+    table = candidates_for_pair(work, "sa", "sb", cfg)
+    assert pairs_of(table, "selected") >= PLANTED
+
+
+def test_scan_context_prefilter_needs_the_keyframes_table(
+    planted: tuple[Path, list[Desc], list[Desc]],
+) -> None:
+    work, _, _ = planted
+    cfg = CFG.model_copy(update={"prefilter": "scan_context"})
+    with pytest.raises(StageError, match=r"keyframes/s[ab]\.parquet.*gmld ingest"):
+        candidates_for_pair(work, "sa", "sb", cfg)
