@@ -85,7 +85,7 @@ tables:
       - {name: keyframe_b, type: int32, doc: Keyframe of session_b.}
       - {name: method, type: string, doc: Descriptor method (gmld or fpfh).}
       - {name: model_id, type: string, doc: Model that made the descriptors.}
-      - {name: global_distance, type: float32, doc: Distance of the pooled global descriptors (the prefilter's score; NaN when exhaustive).}
+      - {name: global_distance, type: float32, doc: "The prefilter's score: distance of the Scan Context ring keys (scan_context) or of the pooled descriptors (global); NaN when exhaustive."}
       - {name: inter_scan_distance, type: float32, doc: Mean of the s smallest local-descriptor distances.}
       - {name: selected, type: bool, doc: "Below the threshold and the minimum among its keyframe's pairs: a loop-closure candidate."}
   verification:

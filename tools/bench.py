@@ -332,7 +332,7 @@ class Metrics:
 def fmt(value: float | None, digits: int = 3, unit: str = "") -> str:
     if value is None or math.isnan(value):
         return "-"
-    if value != 0 and abs(value) < 10**-digits:
+    if value != 0 and abs(value) < min(10**-digits, 1e-3):
         return f"{value:.1e}{unit}"
     return f"{value:.{digits}f}{unit}"
 
@@ -459,6 +459,7 @@ ABLATION_ROWS = (
     ("TE mean, clique SVD (m)", "reg_te_mean/svd_clique", fmt),
     ("RE mean, clique SVD (deg)", "reg_re_mean/svd_clique", fmt),
     ("loop closures accepted", "loop_closures", lambda v: fmt(v, 0)),
+    ("merged ATE RMSE without scan-matching factors (m)", "ate_rmse/without_scan_matching", fmt),
     ("merged ATE RMSE (m)", "ate_rmse", fmt),
 )
 
