@@ -517,6 +517,16 @@ def verification_reasons(runs: Sequence[Run]) -> list[str]:
     return lines
 
 
+def produced_by(runs: Sequence[Run]) -> str:
+    """One line under a table: its commit(s), machine(s) and where its commands are listed."""
+    commits = sorted({str(r.meta["commit"]) for r in runs})
+    machines = sorted({str(r.meta["machine"]) for r in runs})
+    return (
+        f"Produced by commit {', '.join(commits)} on {'; '.join(machines)}; the command of each "
+        'row\'s case is in "Where each figure comes from".'
+    )
+
+
 def report() -> str:
     runs, missing = load_runs()
     out = [BEGIN, "", "## Merge benchmark tables (tools/bench.py)", ""]
@@ -540,6 +550,8 @@ def report() -> str:
         "",
         *table_ate(runs),
         "",
+        produced_by(runs),
+        "",
         "Without scan-matching factors is the paper's ablation of those factors (the first "
         "optimisation of the same run). The odometry column is the best single session's own "
         "ATE. A session with a revisit has a keyframe within 5 m of another session's keyframe "
@@ -551,9 +563,11 @@ def report() -> str:
         "",
         *table_place_recognition(runs),
         "",
+        produced_by(runs),
+        "",
     ]
     out += ["### Table III shape: registration of cross-session pairs within 5 m", ""]
-    out += [*table_registration(runs), ""]
+    out += [*table_registration(runs), "", produced_by(runs), ""]
     out += [
         "### Table IV shape: ablations",
         "",
@@ -563,9 +577,18 @@ def report() -> str:
         "",
         *table_ablations(runs),
         "",
+        produced_by(runs),
+        "",
     ]
-    out += ["### Verification: every candidate's fate", "", *verification_reasons(runs), ""]
-    out += ["### Time per stage and peak memory", "", *table_time(runs), ""]
+    out += [
+        "### Verification: every candidate's fate",
+        "",
+        *verification_reasons(runs),
+        "",
+        produced_by(runs),
+        "",
+    ]
+    out += ["### Time per stage and peak memory", "", *table_time(runs), "", produced_by(runs), ""]
     return "\n".join([*out, END])
 
 
