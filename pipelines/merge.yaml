@@ -40,7 +40,7 @@ merge:
     min_correspondences: 6  # Fewer consistent correspondences: rejected (svd).
     coarse_voxel: 1.0  # Voxel of the coarse GICP (m); null: no coarse stage.
     coarse_max_correspondence_distance: 2.0  # Coarse GICP correspondence distance (m).
-    coarse_min_inlier_ratio: 0.7  # Share of coarse source points with a match below which a candidate is rejected before the fine GICP (calibrate).
+    coarse_min_inlier_ratio: 0.7  # Share of coarse source points with a match below which a candidate is rejected before the fine GICP. tools/coarse_gate.py: candidates the fine GICP alone accepts had 0.86-0.96 (demo) and 0.90-0.96 (BALM); those it rejects 0.00-0.94, so the gate only saves time, and the fine checks still decide.
     voxel: 0.3  # GICP downsampling voxel (m).
     covariance_neighbors: 20  # Neighbours per point covariance.
     max_correspondence_distance: 1.0  # GICP (m).

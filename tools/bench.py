@@ -31,6 +31,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -186,34 +187,27 @@ def machine() -> str:
     return f"{model}, {os.cpu_count()} cores{mem}, {gpu}"
 
 
+def _git(*args: str) -> str:
+    run = subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=False)
+    return run.stdout.strip()
+
+
 def commit() -> str:
     """``HEAD``'s short hash, ``+dirty`` when tracked files differ from it."""
-    head = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=False,
-    ).stdout.strip()
-    dirty = subprocess.run(
-        ["git", "status", "--porcelain", "--untracked-files=no"],
-        cwd=ROOT,
-        capture_output=True,
-        text=True,
-        check=False,
-    ).stdout.strip()
+    head = _git("rev-parse", "--short", "HEAD")
+    dirty = _git("status", "--porcelain", "--untracked-files=no")
     return head + ("+dirty" if dirty else "") if head else "unknown"
 
 
 def timed(argv: Sequence[str], log: Path) -> dict[str, Any]:
     """Run ``argv`` from the project root; its wall time and peak RSS (own, via wait4)."""
-    start = dt.datetime.now(dt.timezone.utc)
+    start = time.perf_counter()
     with log.open("a") as out:
         out.write(f"$ {shlex.join(argv)}\n")
         out.flush()
         proc = subprocess.Popen(list(argv), cwd=ROOT, stdout=out, stderr=subprocess.STDOUT)
         _, status, usage = os.wait4(proc.pid, 0)
-    seconds = (dt.datetime.now(dt.timezone.utc) - start).total_seconds()
+    seconds = time.perf_counter() - start
     rc = os.waitstatus_to_exitcode(status)
     return {
         "argv": [str(a) for a in argv],

@@ -7,11 +7,10 @@ from typing import Annotated
 
 import typer
 from rich.console import Console
-from rich.progress import TaskID
 
 from gmld_logs.cli.eval_cmd import print_eval_summary
 from gmld_logs.cli.merge_cmd import print_merge_summary
-from gmld_logs.cli.progress import progress_bar
+from gmld_logs.cli.progress import labelled_reporter, progress_bar
 
 
 def demo(
@@ -29,13 +28,7 @@ def demo(
     console = Console(highlight=False)
     console.print(f"gmld demo: simulating, merging and evaluating into {out}/ ...")
     with progress_bar(console) as bar:
-        tasks: dict[str, TaskID] = {}
-
-        def report(stage: str, done: int, total: int | None) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done, total=total)
-
+        report = labelled_reporter(bar)
         result = run_demo(out, progress=report)
     print_merge_summary(console, result.merge, out)
     print_eval_summary(console, result.evaluation, out)

@@ -8,10 +8,9 @@ from typing import Annotated, Any
 
 import typer
 from rich.console import Console
-from rich.progress import TaskID
 from rich.table import Table
 
-from gmld_logs.cli.progress import progress_bar
+from gmld_logs.cli.progress import labelled_reporter, progress_bar
 
 
 def _format(value: float, unit: str) -> str:
@@ -57,13 +56,7 @@ def evaluate(
         raise ConfigError(f"--truth-format {truth_format}: choose auto, sim, balm or tum")
     console = Console(highlight=False)
     with progress_bar(console) as bar:
-        tasks: dict[str, TaskID] = {}
-
-        def report(label: str, done: int, total: int) -> None:
-            if label not in tasks:
-                tasks[label] = bar.add_task(label, total=total)
-            bar.update(tasks[label], completed=done, total=total)
-
+        report = labelled_reporter(bar)
         summary = run_evaluation(
             out,
             truth,

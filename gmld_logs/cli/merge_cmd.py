@@ -8,10 +8,9 @@ from typing import Annotated, Any
 import typer
 from rich import box
 from rich.console import Console
-from rich.progress import TaskID
 from rich.table import Table
 
-from gmld_logs.cli.progress import progress_bar
+from gmld_logs.cli.progress import labelled_reporter, progress_bar
 
 
 def load_merge_config(path: Path | None, overrides: dict[str, dict[str, Any]]) -> Any:
@@ -71,13 +70,7 @@ def merge(
     )
     console = Console(highlight=False)
     with progress_bar(console) as bar:
-        tasks: dict[str, TaskID] = {}
-
-        def report(stage: str, done: int, total: int | None) -> None:
-            if stage not in tasks:
-                tasks[stage] = bar.add_task(stage, total=total)
-            bar.update(tasks[stage], completed=done, total=total)
-
+        report = labelled_reporter(bar)
         summary = run_merge(logs, out, cfg, progress=report)
     print_merge_summary(console, summary, out)
     return 0

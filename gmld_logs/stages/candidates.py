@@ -100,10 +100,11 @@ class CandidatesConfig(BaseModel):
     ``prefilter``: which keyframe pairs get the exact score. ``scan_context`` retrieves by the
     ring keys of Scan Context (Kim and Kim 2018: mean height per range ring, rotation
     invariant) computed from the keyframe clouds; on the simulated KITTI 00 benchmark (4
-    sessions, 82 keyframe/session queries with a true match, shipped weights) its top 10 held
-    a true match for 95 % of them and the exact re-ranking put one first for 32 %, against
-    17 % for the exhaustive search and 12 % for ``global`` (the pooled-descriptor prefilter
-    of session 2): the pooled learned descriptors are weaker than the clouds' ring keys.
+    sessions, 82 keyframe/session queries with a true match, shipped weights;
+    ``tools/eval_retrieval.py``) its top 10 held a true match for 95 % of them and the exact
+    re-ranking put one first for 32 %, against 17 % for the exhaustive search and for
+    ``global`` (whose top 10 held a true match for only 29 %): with today's weak learned
+    descriptors, the ring keys' rejection of look-alikes is what helps.
 
     ``pooling`` (global descriptor of the ``global`` prefilter): on the same data ``gem`` kept the
     exhaustive best match of 98.3 % of session_a keyframes at ``top_k`` 10 (``mean`` 97.5 %,

@@ -121,7 +121,9 @@ class VerifyConfig(BaseModel):
         ge=0,
         le=1,
         description="Share of coarse source points with a match below which a candidate is "
-        "rejected before the fine GICP (calibrate).",
+        "rejected before the fine GICP. tools/coarse_gate.py: candidates the fine GICP alone "
+        "accepts had 0.86-0.96 (demo) and 0.90-0.96 (BALM); those it rejects 0.00-0.94, so "
+        "the gate only saves time, and the fine checks still decide.",
     )
     voxel: float = Field(0.3, gt=0, description="GICP downsampling voxel (m).")
     covariance_neighbors: int = Field(20, ge=5, description="Neighbours per point covariance.")
@@ -316,10 +318,9 @@ def register_candidate(
         num_threads=cfg.num_threads,
     )
     T = res.T_target_source
-    finite = bool(np.isfinite(T).all() and np.isfinite(res.H).all() and np.isfinite(res.error))
+    finite = _finite(res)
     info = information_from_hessian(res.H) if finite else _NAN6
-    out_of_iterations = not res.converged and res.iterations >= cfg.max_iterations - 1
-    if not finite or res.num_inliers == 0 or out_of_iterations:
+    if _failed(res, cfg):
         reason = "gicp_failed"
     elif float(np.linalg.norm(T[:3, 3])) > cfg.max_distance:
         reason = "distance"
@@ -340,13 +341,25 @@ def register_candidate(
     )
 
 
+def _finite(res: GicpResult) -> bool:
+    return bool(
+        np.isfinite(res.T_target_source).all()
+        and np.isfinite(res.H).all()
+        and np.isfinite(res.error)
+    )
+
+
+def _failed(res: GicpResult, cfg: VerifyConfig) -> bool:
+    """Non-finite, without inliers or out of iterations: the ``gicp_failed`` verdict."""
+    out_of_iterations = not res.converged and res.iterations >= cfg.max_iterations - 1
+    return not _finite(res) or res.num_inliers == 0 or out_of_iterations
+
+
 def _coarse_verdict(rough: GicpResult, cfg: VerifyConfig) -> str | None:
     """Why the coarse GICP rejects a candidate (None: go on to the fine GICP)."""
-    T = rough.T_target_source
-    finite = bool(np.isfinite(T).all() and np.isfinite(rough.error))
-    out_of_iterations = not rough.converged and rough.iterations >= cfg.max_iterations - 1
-    if not finite or rough.num_inliers == 0 or out_of_iterations:
+    if _failed(rough, cfg):
         return "gicp_failed"
+    T = rough.T_target_source
     if float(np.linalg.norm(T[:3, 3])) > cfg.max_distance + cfg.coarse_max_correspondence_distance:
         return "distance"
     if rough.inlier_ratio < cfg.coarse_min_inlier_ratio:
