@@ -25,6 +25,8 @@ merge:
     prefilter: scan_context  # scan_context: top_k by Scan Context ring keys of the clouds; global: top_k by pooled local descriptors; exhaustive: every pair.
     pooling: gem  # Global descriptor: mean, gem (sign-split GeM p=3) or mean_max.
     top_k: 10  # Keyframes retrieved per keyframe and direction.
+    scan_context_select: true  # Also select, per keyframe, its retrieved pair of smallest Scan Context distance (below scan_context_threshold); false: the paper's rule alone.
+    scan_context_threshold: 0.55  # Scan Context distance below which a pair can be selected; tools/calibrate_scan_context.py on the four training worlds: 98 % of true best matches (< 5 m) lie below 0.55, and 41 % of false ones (> 20 m), which verify rejects.
     intra_session: false  # Also pairs within each session.
     min_index_gap: 50  # Intra-session pairs: keyframe indices at least this far apart.
     batch_pairs: 8  # Keyframe pairs per batched matmul.
@@ -38,6 +40,7 @@ merge:
     consistency_tau: 1.0  # Length consistency tolerance |d_a - d_b| (m).
     clique_exact_limit: 100  # Max clique: exact search up to this many vertices after pruning.
     min_correspondences: 6  # Fewer consistent correspondences: rejected (svd).
+    initial_guesses: [svd, scan_context]  # GICP starts tried in turn until one passes: svd (descriptor correspondences, the paper) and scan_context (the Scan Context yaw, no translation).
     coarse_voxel: 1.0  # Voxel of the coarse GICP (m); null: no coarse stage.
     coarse_max_correspondence_distance: 2.0  # Coarse GICP correspondence distance (m).
     coarse_min_inlier_ratio: 0.7  # Share of coarse source points with a match below which a candidate is rejected before the fine GICP. tools/coarse_gate.py: candidates the fine GICP alone accepts had 0.86-0.96 (demo) and 0.90-0.96 (BALM); those it rejects 0.00-0.94, so the gate only saves time, and the fine checks still decide.

@@ -3,7 +3,7 @@
 # Types: string, bool, int32, int64, float32, float64, list<T>, T[n] (fixed-size list).
 # Transforms are row-major 4x4 (16 values), named T_target_source. 6x6 information matrices are
 # row-major (36 values) in the tangent order [tx, ty, tz, rx, ry, rz] (rotation vector; ROS order).
-version: 3
+version: 4
 tables:
   sessions:
     description: One row per ingested log (a mapping session) and what reading it found.
@@ -76,6 +76,13 @@ tables:
       - {name: descriptors, type: list<float32>, doc: "n x D descriptors, row-major; L2-normalised for gmld."}
       - {name: covariances, type: "list<float32[9]>", doc: Covariance of the 20 nearest dense points of each keypoint.}
       - {name: normals, type: "list<float32[3]>", doc: Surface normal per keypoint (toward the sensor).}
+  scan_context:
+    description: "Per keyframe: its Scan Context place descriptor (Kim and Kim 2018: 20 rings x 60 sectors out to 80 m, the highest point of each cell), written by the describe stage; read by the candidates stage (ring-key prefilter, Scan Context selection) and by verify (yaw guess)."
+    columns:
+      - {name: session, type: string, doc: Session id.}
+      - {name: keyframe, type: int32, doc: Keyframe index in the session.}
+      - {name: stamp_ns, type: int64, doc: The keyframe's stamp.}
+      - {name: descriptor, type: "float32[1200]", doc: "Rings x sectors, row-major: ring 0 nearest the sensor, sectors counter-clockwise from its x axis; height + 2 m of the highest point, 0 when empty."}
   candidates:
     description: "Keyframe pairs of two sessions scored by the candidates stage (`gmld merge`, stage 1): every pair the prefilter retrieved, with its exact inter-scan distance."
     columns:
@@ -87,7 +94,9 @@ tables:
       - {name: model_id, type: string, doc: Model that made the descriptors.}
       - {name: global_distance, type: float32, doc: "The prefilter's score: distance of the Scan Context ring keys (scan_context) or of the pooled descriptors (global); NaN when exhaustive."}
       - {name: inter_scan_distance, type: float32, doc: Mean of the s smallest local-descriptor distances.}
-      - {name: selected, type: bool, doc: "Below the threshold and the minimum among its keyframe's pairs: a loop-closure candidate."}
+      - {name: scan_context_distance, type: float32, doc: "Scan Context distance of the pair's clouds (0..2, best of all yaw shifts); NaN when scan_context_select is off."}
+      - {name: selected, type: bool, doc: "A loop-closure candidate: see selected_by."}
+      - {name: selected_by, type: string, nullable: true, doc: "Why selected: gmld (inter-scan distance below the threshold and the smallest of one of its keyframes' pairs, the paper's rule), scan_context (the same rule on scan_context_distance and scan_context_threshold), both; null when not selected."}
   verification:
     description: Every candidate's registration and fate (`gmld merge`, stage 2).
     columns:
@@ -98,6 +107,7 @@ tables:
       - {name: inter_scan_distance, type: float32, doc: From the candidates stage.}
       - {name: correspondences, type: int32, doc: Keypoint correspondences the SVD used.}
       - {name: T_a_b_svd, type: "float64[16]", doc: Coarse pose of keyframe b in keyframe a's sensor frame (SVD).}
+      - {name: initial_guess, type: string, doc: "Start of the GICP that T_a_b, gicp_error, inlier_ratio and reason come from: svd (the descriptor correspondences) or scan_context (the Scan Context yaw, no translation), the first of verify's initial_guesses that passed the per-candidate checks, else the first tried."}
       - {name: T_a_b, type: "float64[16]", doc: Refined pose after GICP.}
       - {name: gicp_error, type: float64, doc: GICP error per inlier at the solution.}
       - {name: inlier_ratio, type: float64, doc: Share of source points with a GICP correspondence.}

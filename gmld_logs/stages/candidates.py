@@ -21,7 +21,10 @@ Per session pair (``session_a < session_b``; ``session_a == session_b`` for intr
    exactly from the float32 descriptors, and the ``s`` smallest exact distances are averaged.
    The result equals a brute-force float64 computation to about 1e-7. On CPU, ``threads``
    batches run in parallel, each single-threaded.
-4. Selection (see ``select_candidates``).
+4. Selection (see ``selection``): the paper's rule on the inter-scan distance
+   (``select_candidates``), and with ``scan_context_select`` the same rule on the Scan Context
+   distance of the pair's clouds (:mod:`.scan_contexts`), whose rotation-invariant matching
+   finds the revisits that today's weakly trained descriptors rank poorly.
 
 Memory: two blocks per session pair (float32 + bfloat16, about 0.6 GB each for 256 keyframes of
 1,500 x 256) plus per-thread batch buffers; disk: the temporary raw files, as large as the
@@ -30,8 +33,9 @@ descriptors, under ``WORK/candidates/.tmp-*`` (removed at the end).
 Output ``WORK/candidates/<a>__<b>-<method>.parquet`` (table ``candidates``): every retrieved pair
 with its exact distance and ``selected`` flag. The Parquet schema metadata ``gmld.key`` holds a
 hash of both sessions' descriptor model ids, keyframe ids and keypoint counts and of the
-distance-relevant configuration; a file with the same key is reused. ``gmld.threshold`` holds the
-threshold its ``selected`` column was made with: a changed threshold only re-selects.
+distance-relevant configuration; a file with the same key is reused. ``gmld.threshold`` and
+``gmld.scan_context_threshold`` hold the thresholds its selection was made with: a changed
+threshold only re-selects.
 """
 
 from __future__ import annotations
@@ -58,10 +62,10 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from gmld_logs.errors import OutputError, SchemaError, StageError
 from gmld_logs.stages.describe import descriptors_path
+from gmld_logs.stages.scan_contexts import SCAN_CONTEXT, read_scan_contexts, ring_keys
 from gmld_logs.tables import (
     atomic_path,
     check_table,
-    points_of,
     read_table,
     table_schema,
     writer_options,
@@ -72,16 +76,27 @@ Progress = Callable[[str, int, int], None]
 Pooling = Literal["mean", "gem", "mean_max"]
 
 #: Bump when the output of an unchanged configuration changes (invalidates cached files).
-STAGE_VERSION = 1
+STAGE_VERSION = 2
 KEY_META = b"gmld.key"
 THRESHOLD_META = b"gmld.threshold"
+SC_THRESHOLD_META = b"gmld.scan_context_threshold"
 #: Config fields that change the retrieved pairs or their distances (the cache key).
-_KEY_FIELDS = {"method", "s", "prefilter", "pooling", "top_k", "intra_session", "min_index_gap"}
+_KEY_FIELDS = {
+    "method",
+    "s",
+    "prefilter",
+    "pooling",
+    "top_k",
+    "intra_session",
+    "min_index_gap",
+    "scan_context_select",
+}
 #: Unit roundoff of bfloat16 (8-bit significand) and float32.
 _U_BF16 = 2.0**-8
 _U_F32 = 2.0**-24
 #: Rows per row group of the similarity matrix (the first, full-matrix reduction).
 _GROUP = 16
+_SC_CHUNK = 4096  # pairs per batched Scan Context distance
 #: Descriptors whose squared norms all lie within this of 1 take the similarity path.
 _UNIT_TOL = 1e-2
 
@@ -128,6 +143,18 @@ class CandidatesConfig(BaseModel):
         "gem", description="Global descriptor: mean, gem (sign-split GeM p=3) or mean_max."
     )
     top_k: int = Field(10, ge=1, description="Keyframes retrieved per keyframe and direction.")
+    scan_context_select: bool = Field(
+        True,
+        description="Also select, per keyframe, its retrieved pair of smallest Scan Context "
+        "distance (below scan_context_threshold); false: the paper's rule alone.",
+    )
+    scan_context_threshold: float = Field(
+        0.55,
+        gt=0,
+        description="Scan Context distance below which a pair can be selected; "
+        "tools/calibrate_scan_context.py on the four training worlds: 98 % of true best "
+        "matches (< 5 m) lie below 0.55, and 41 % of false ones (> 20 m), which verify rejects.",
+    )
     intra_session: bool = Field(False, description="Also pairs within each session.")
     min_index_gap: int = Field(
         50, ge=1, description="Intra-session pairs: keyframe indices at least this far apart."
@@ -288,6 +315,7 @@ class _Session:
     counts: NDArray[np.int64]  # (N,) keypoints
     starts: NDArray[np.int64]  # (N,) first row in ``raw``
     global_desc: torch.Tensor  # (N, Dg) float32, unit rows
+    scan_context: NDArray[np.float32] | None  # (N, rings, sectors) when the config uses them
     raw_path: Path  # (rows, D) float32, row-major
     max_norm: float
     norm_dev: float  # max | |f|^2 - 1 |
@@ -352,8 +380,12 @@ def _load_session(
     count = np.concatenate(counts) if counts else np.zeros(0, np.int64)
     kf = np.concatenate(keyframes) if keyframes else np.zeros(0, np.int64)
     global_desc = torch.from_numpy(np.stack(pooled)) if pooled else torch.zeros(0, 1)
+    places = None
+    if cfg.prefilter == "scan_context" or cfg.scan_context_select:
+        places = read_scan_contexts(work, session, kf)
     if cfg.prefilter == "scan_context":
-        global_desc = torch.from_numpy(ring_keys(work, session, kf))
+        assert places is not None
+        global_desc = torch.from_numpy(ring_keys(places))
     return _Session(
         name=session,
         meta=meta,
@@ -362,34 +394,11 @@ def _load_session(
         counts=count,
         starts=np.concatenate([[0], np.cumsum(count)[:-1]]).astype(np.int64),
         global_desc=global_desc,
+        scan_context=places,
         raw_path=raw_path,
         max_norm=max_norm,
         norm_dev=norm_dev,
     )
-
-
-def ring_keys(work: Path, session: str, keyframes: NDArray[np.int64]) -> NDArray[np.float32]:
-    """Scan Context ring keys ``(N, rings)`` of ``keyframes`` (in that order) from their clouds."""
-    from gmld_logs.baselines.scan_context import ScanContext
-
-    path = work / "keyframes" / f"{session}.parquet"
-    if not path.is_file():
-        raise StageError(f"{path}: no such keyframes table; run `gmld ingest` first")
-    sc = ScanContext()
-    found: dict[int, NDArray[np.float64]] = {}
-    for batch in _batches(path, ["keyframe", "points"]):
-        for k, pts in zip(batch["keyframe"].to_pylist(), batch["points"], strict=True):
-            found[int(k)] = sc.describe(points_of(pts))[1]
-    missing = [int(k) for k in keyframes if int(k) not in found]
-    if missing:
-        raise StageError(
-            f"{path}: keyframe {missing[0]} has descriptors but no cloud; run `gmld merge` again "
-            "(ingest and describe are out of step)"
-        )
-    out = np.zeros((len(keyframes), sc.rings), np.float32)
-    for i, k in enumerate(keyframes.tolist()):
-        out[i] = found[int(k)]
-    return out
 
 
 def _batches(path: Path, columns: list[str]) -> Iterator[pa.RecordBatch]:
@@ -1015,14 +1024,43 @@ def _nodes(
     return inverse[: len(keyframe_a)], inverse[len(keyframe_a) :]
 
 
-def _selected_column(table: pa.Table, threshold: float) -> NDArray[np.bool_]:
+def selection(
+    node_a: NDArray[np.int64],
+    node_b: NDArray[np.int64],
+    distance: NDArray[np.floating],
+    scan_context_distance: NDArray[np.floating],
+    cfg: CandidatesConfig,
+) -> tuple[NDArray[np.bool_], list[str | None]]:
+    """``selected`` and ``selected_by`` of a pair table: the paper's rule on the inter-scan
+    distance, and (``scan_context_select``) the same rule on the Scan Context distance."""
+    by_gmld = select_candidates(node_a, node_b, distance, cfg.threshold)
+    by_sc = np.zeros(len(by_gmld), bool)
+    sc = np.asarray(scan_context_distance, np.float64)
+    if cfg.scan_context_select and len(sc):
+        by_sc = select_candidates(
+            node_a, node_b, np.where(np.isnan(sc), np.inf, sc), cfg.scan_context_threshold
+        )
+    names = np.array([None, "gmld", "scan_context", "both"], dtype=object)
+    return by_gmld | by_sc, names[by_gmld.astype(int) + 2 * by_sc.astype(int)].tolist()
+
+
+def _reselect(table: pa.Table, cfg: CandidatesConfig) -> pa.Table:
+    """``table`` with its selection columns recomputed from its stored distances."""
     ka = table["keyframe_a"].to_numpy().astype(np.int64)
     kb = table["keyframe_b"].to_numpy().astype(np.int64)
     intra = table.num_rows > 0 and table["session_a"][0] == table["session_b"][0]
     node_a, node_b = _nodes(ka, kb, bool(intra))
-    return select_candidates(
-        node_a, node_b, table["inter_scan_distance"].to_numpy(zero_copy_only=False), threshold
+    selected, selected_by = selection(
+        node_a,
+        node_b,
+        table["inter_scan_distance"].to_numpy(zero_copy_only=False),
+        table["scan_context_distance"].to_numpy(zero_copy_only=False),
+        cfg,
     )
+    columns = {"selected": pa.array(selected), "selected_by": pa.array(selected_by, pa.string())}
+    for name, values in columns.items():
+        table = table.set_column(table.schema.get_field_index(name), name, values)
+    return table
 
 
 def _pair_key(meta_a: _Meta, meta_b: _Meta, cfg: CandidatesConfig) -> str:
@@ -1038,27 +1076,43 @@ def _pair_key(meta_a: _Meta, meta_b: _Meta, cfg: CandidatesConfig) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _write(table: pa.Table, path: Path, key: str, threshold: float) -> None:
+def _write(table: pa.Table, path: Path, key: str, cfg: CandidatesConfig) -> None:
     table = check_table("candidates", table)
     meta = dict(table.schema.metadata or {})
     meta[KEY_META] = key.encode()
-    meta[THRESHOLD_META] = repr(float(threshold)).encode()
+    meta[THRESHOLD_META] = repr(float(cfg.threshold)).encode()
+    meta[SC_THRESHOLD_META] = repr(float(cfg.scan_context_threshold)).encode()
     table = table.replace_schema_metadata(meta)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, **writer_options("candidates"))
 
 
-def _stored(path: Path) -> tuple[str, float] | None:
-    """``(key, threshold)`` of an existing candidates file, None when absent or unreadable."""
+def _stored(path: Path) -> tuple[str, tuple[float, float]] | None:
+    """``(key, (threshold, scan_context_threshold))`` of an existing candidates file, None when
+    absent or unreadable."""
     if not path.is_file():
         return None
     try:
         meta = pq.read_schema(path).metadata or {}
     except (OSError, pa.ArrowInvalid):
         return None
-    if KEY_META not in meta or THRESHOLD_META not in meta:
+    if any(k not in meta for k in (KEY_META, THRESHOLD_META, SC_THRESHOLD_META)):
         return None
-    return meta[KEY_META].decode(), float(meta[THRESHOLD_META].decode())
+    thresholds = float(meta[THRESHOLD_META].decode()), float(meta[SC_THRESHOLD_META].decode())
+    return meta[KEY_META].decode(), thresholds
+
+
+def _scan_context_distances(
+    a: _Session, b: _Session, ia: NDArray[np.int64], ib: NDArray[np.int64], cfg: CandidatesConfig
+) -> NDArray[np.float32]:
+    """Scan Context distance of every retrieved pair (NaN when ``scan_context_select`` is off)."""
+    out = np.full(len(ia), np.nan, np.float32)
+    if not cfg.scan_context_select or a.scan_context is None or b.scan_context is None:
+        return out
+    for lo in range(0, len(ia), _SC_CHUNK):
+        sl = slice(lo, lo + _SC_CHUNK)
+        out[sl] = SCAN_CONTEXT.paired_distances(a.scan_context[ia[sl]], b.scan_context[ib[sl]])[0]
+    return out
 
 
 def _pair_table(
@@ -1079,11 +1133,12 @@ def _pair_table(
     dist = scorer.score(ia, ib, report)
     if timings is not None:
         timings.update(prefilter=t1 - t0, score=time.perf_counter() - t1)
+    sc_dist = _scan_context_distances(a, b, ia, ib, cfg)
     ka, kb = a.keyframes[ia], b.keyframes[ib]
     order = np.lexsort((kb, ka))
-    ka, kb, gdist, dist = ka[order], kb[order], gdist[order], dist[order]
+    ka, kb, gdist, dist, sc_dist = ka[order], kb[order], gdist[order], dist[order], sc_dist[order]
     node_a, node_b = _nodes(ka, kb, a is b)
-    selected = select_candidates(node_a, node_b, dist, cfg.threshold)
+    selected, selected_by = selection(node_a, node_b, dist, sc_dist, cfg)
     n = len(ka)
     table = pa.table(
         {
@@ -1095,7 +1150,9 @@ def _pair_table(
             "model_id": pa.array([a.meta.model_id or b.meta.model_id] * n, pa.string()),
             "global_distance": pa.array(gdist.astype(np.float32)),
             "inter_scan_distance": pa.array(dist.astype(np.float32)),
+            "scan_context_distance": pa.array(sc_dist.astype(np.float32)),
             "selected": pa.array(selected),
+            "selected_by": pa.array(selected_by, pa.string()),
         }
     )
     return check_table("candidates", table)
@@ -1219,13 +1276,9 @@ def run_candidates(
         if stored is not None and stored[0] == key:
             table = read_table("candidates", path)
             status: Literal["reused", "reselected"] = "reused"
-            if stored[1] != cfg.threshold:
-                table = table.set_column(
-                    table.schema.get_field_index("selected"),
-                    "selected",
-                    pa.array(_selected_column(table, cfg.threshold)),
-                )
-                _write(table, path, key, cfg.threshold)
+            if stored[1] != (cfg.threshold, cfg.scan_context_threshold):
+                table = _reselect(table, cfg)
+                _write(table, path, key, cfg)
                 status = "reselected"
             selected = int(np.count_nonzero(table["selected"].to_numpy(zero_copy_only=False)))
             results.append(
@@ -1243,7 +1296,7 @@ def run_candidates(
                 timings = {"load": time.perf_counter() - t0}
                 _check_compatible(sa, sb, work)
                 table = _pair_table(sa, sb, cfg, progress, timings)
-                _write(table, path, key, cfg.threshold)
+                _write(table, path, key, cfg)
                 selected = int(np.count_nonzero(table["selected"].to_numpy(zero_copy_only=False)))
                 seconds = time.perf_counter() - t0
                 results.append(

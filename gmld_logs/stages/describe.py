@@ -1,6 +1,7 @@
 """The describe stage: keypoints and local descriptors for every keyframe of a work directory.
 
-Reads ``WORK/keyframes/<session>.parquet``, writes ``WORK/descriptors/<session>-<method>.parquet``.
+Reads ``WORK/keyframes/<session>.parquet``, writes ``WORK/descriptors/<session>-<method>.parquet``
+and, in the same pass over the clouds, the Scan Context table (:mod:`.scan_contexts`).
 A keyframe already described by the same model (``model_id``) is kept, not recomputed; a row is
 kept only for the same keyframe index and cloud stamp (a re-ingested log may renumber them).
 """
@@ -19,7 +20,8 @@ import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
 from gmld_logs.errors import StageError
-from gmld_logs.tables import TableWriter, points_column, read_table
+from gmld_logs.stages.scan_contexts import ScanContextWriter
+from gmld_logs.tables import TableWriter, points_column, points_of, read_table
 
 Progress = Callable[[int, int], None]
 
@@ -97,6 +99,7 @@ def describe_session(
     keyframes = pq.ParquetFile(kf_path)
     total = keyframes.metadata.num_rows
     writer = TableWriter("descriptors", out)
+    places = ScanContextWriter(work, session)
     done = new = 0
     try:
         for batch in keyframes.iter_batches(
@@ -109,21 +112,28 @@ def describe_session(
                 strict=True,
             ):
                 kept = previous.get(keyframe)
-                if kept is not None and kept["stamp_ns"][0].as_py() == stamp:
+                if kept is None or kept["stamp_ns"][0].as_py() != stamp:
+                    kept = None
+                placed = places.has(keyframe, stamp)
+                if kept is not None:
                     writer.write(kept)
-                else:
-                    points = np.asarray(pts.values.flatten().to_numpy(), np.float32).reshape(-1, 3)
-                    writer.write(
-                        _row(session, keyframe, stamp, describer, describer.describe(points))
-                    )
-                    new += 1
+                if kept is None or not placed:  # decode the cloud only when it is needed
+                    points = points_of(pts)
+                    if not placed:
+                        places.add(keyframe, stamp, points)
+                    if kept is None:
+                        found = describer.describe(points)
+                        writer.write(_row(session, keyframe, stamp, describer, found))
+                        new += 1
                 done += 1
                 if progress is not None:
                     progress(done, total)
     except BaseException:
         writer.close(ok=False)
+        places.close(ok=False)
         raise
     writer.close()
+    places.close()
     return new, done - new
 
 

@@ -41,8 +41,9 @@ suffix names another method or estimate; ``session`` is null for run-wide figure
 * Registration: all cross-session keyframe pairs within 5 m in ground truth
   (``reg_pairs_within``), sampled to ``max_pairs`` with a fixed seed (``reg_pairs``); ``reg_*``
   is the system's registration (:func:`gmld_logs.stages.verify.register_candidate` with the
-  default :class:`~gmld_logs.stages.verify.VerifyConfig`: max-clique filtered SVD on the s = 256
-  best correspondences, then GICP), ``/svd`` plain SVD on the s best correspondences
+  merge's :class:`~gmld_logs.stages.verify.VerifyConfig`: by default max-clique filtered SVD on
+  the s = 256 best correspondences, then GICP, and the Scan Context yaw start when that fails),
+  ``/svd`` plain SVD on the s best correspondences
   (:func:`gmld_logs.model.registration.register_from_descriptors`, the paper's descriptor-only
   figure), ``/svd_clique`` the clique-filtered SVD alone, ``/fpfh_ransac`` the baseline (with
   baselines): ``reg_recall`` (RE < 5 deg and TE < 2 m, over all pairs), ``reg_te_mean``,
@@ -674,6 +675,7 @@ def _register_chunk(
 
     from gmld_logs.baselines.fpfh_ransac import fpfh_ransac
     from gmld_logs.model.registration import register_from_descriptors
+    from gmld_logs.stages.scan_contexts import read_scan_contexts
     from gmld_logs.stages.verify import prepare_cloud, register_candidate
 
     cfg = merge_verify_config(work.parent)
@@ -682,6 +684,11 @@ def _register_chunk(
         need.setdefault(str(truth.sessions[r]), set()).add(int(truth.keyframes[r]))
     desc = {s: read_descriptions_of(work, s, method, sorted(k)) for s, k in need.items()}
     clouds = {s: read_clouds(work, s, sorted(k)) for s, k in need.items()}
+    places: dict[str, dict[int, Any]] = {}
+    if "scan_context" in cfg.initial_guesses:
+        for s, k in need.items():
+            ids = sorted(k)
+            places[s] = dict(zip(ids, read_scan_contexts(work, s, np.asarray(ids)), strict=True))
     gicp_clouds: dict[tuple[str, int], Any] = {}
 
     def gicp_cloud(s: str, k: int) -> Any:
@@ -708,7 +715,8 @@ def _register_chunk(
             s=cfg.s,
         )
         t1 = time.perf_counter()
-        reg = register_candidate(da, db, gicp_cloud(sa, ka), gicp_cloud(sb, kb), cfg)
+        both = (places[sa][ka], places[sb][kb]) if places else None
+        reg = register_candidate(da, db, gicp_cloud(sa, ka), gicp_cloud(sb, kb), cfg, both)
         t2 = time.perf_counter()
         estimates["svd"].append(T_svd.numpy().astype(np.float64))
         estimates["svd_clique"].append(reg.T_svd)

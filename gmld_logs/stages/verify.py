@@ -8,10 +8,15 @@ Per selected candidate (keyframe a of session A, keyframe b of session B):
    today's descriptors), ``none`` keeps all s (the paper's plain SVD);
 3. Kabsch SVD on them -> ``T_a_b_svd`` (reason ``svd`` when fewer than ``min_correspondences``
    or degenerate);
-4. a coarse GICP (``coarse_voxel`` clouds, ``coarse_max_correspondence_distance``) from
-   ``T_a_b_svd`` rejects the hopeless cheaply: out of iterations (``gicp_failed``), farther
-   than ``max_distance`` plus that correspondence distance (``distance``) or fewer than
-   ``coarse_min_inlier_ratio`` inliers (``inlier_ratio``); ``coarse_voxel: null`` skips it;
+4. each of ``initial_guesses`` in turn, until one passes every check below: ``svd`` starts
+   from ``T_a_b_svd``, ``scan_context`` from the yaw of the two clouds' Scan Context match
+   (:mod:`.scan_contexts`; no translation: loop-closure keyframes lie within ``max_distance``),
+   which needs no descriptor correspondences at all. The row keeps the first guess that passed,
+   else the first one tried (column ``initial_guess``). From that start, a coarse GICP
+   (``coarse_voxel`` clouds, ``coarse_max_correspondence_distance``) rejects the hopeless
+   cheaply: out of iterations (``gicp_failed``), farther than ``max_distance`` plus that
+   correspondence distance (``distance``) or fewer than ``coarse_min_inlier_ratio`` inliers
+   (``inlier_ratio``); ``coarse_voxel: null`` skips it;
 5. GICP (small_gicp, target = cloud a, source = cloud b, ``voxel`` clouds) from the coarse
    pose -> ``T_a_b`` (``gicp_failed``: non-finite, no inliers or out of iterations), then
    ``max_distance`` (``distance``), ``min_inlier_ratio`` (``inlier_ratio``) and
@@ -55,6 +60,7 @@ from gmld_logs.geometry.gicp import (
     preprocess,
 )
 from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
+from gmld_logs.stages.scan_contexts import SCAN_CONTEXT, read_scan_contexts
 from gmld_logs.tables import (
     atomic_path,
     check_table,
@@ -68,6 +74,7 @@ from gmld_logs.tables import (
 )
 
 F64 = NDArray[np.float64]
+InitialGuess = Literal["svd", "scan_context"]
 Progress = Callable[[int, int], None]
 REASONS = (
     "accepted",
@@ -78,7 +85,7 @@ REASONS = (
     "gicp_error",
     "consistency",
 )
-_KEY_VERSION = "verify/2"
+_KEY_VERSION = "verify/3"
 _V = TypeVar("_V")
 
 
@@ -109,6 +116,12 @@ class VerifyConfig(BaseModel):
     )
     min_correspondences: int = Field(
         6, ge=3, description="Fewer consistent correspondences: rejected (svd)."
+    )
+    initial_guesses: tuple[InitialGuess, ...] = Field(
+        ("svd", "scan_context"),
+        min_length=1,
+        description="GICP starts tried in turn until one passes: svd (descriptor "
+        "correspondences, the paper) and scan_context (the Scan Context yaw, no translation).",
     )
     coarse_voxel: float | None = Field(
         1.0, gt=0, description="Voxel of the coarse GICP (m); null: no coarse stage."
@@ -197,6 +210,7 @@ class SessionInputs:
     path_m: F64  # (n,) distance travelled along the keyframes
     descriptions: Mapping[int, KeyframeDescription]
     clouds: Mapping[int, CandidateCloud]
+    places: Mapping[int, NDArray[np.float32]] = field(default_factory=dict)  # Scan Contexts
 
     def rows(self, keyframes: Iterable[int]) -> NDArray[np.int64]:
         """Row of every keyframe in ``keyframes``/``T_odom_sensor``/``path_m``."""
@@ -222,6 +236,7 @@ class Registration:
 
     correspondences: int
     T_svd: F64
+    initial_guess: str
     T: F64
     gicp_error: float
     inlier_ratio: float
@@ -280,24 +295,24 @@ def coarse_pose(src: F64, dst: F64, cfg: VerifyConfig) -> tuple[F64 | None, int]
     return cons.kabsch(src, dst), len(src)
 
 
-def register_candidate(
-    desc_a: KeyframeDescription,
-    desc_b: KeyframeDescription,
-    cloud_a: CandidateCloud,
-    cloud_b: CandidateCloud,
-    cfg: VerifyConfig,
-) -> Registration:
-    """SVD, coarse GICP, then GICP of one candidate, with its per-candidate verdict."""
-    src, dst = best_correspondences(desc_a, desc_b, cfg.s)
-    T_svd, used = coarse_pose(src, dst, cfg)
-    if T_svd is None:
-        return Registration(used, _NAN4, _NAN4, np.nan, np.nan, _NAN6, "svd")
-    T_init = T_svd
+def yaw_guess(place_a: NDArray[np.floating], place_b: NDArray[np.floating]) -> F64:
+    """``T_a_b`` start from two Scan Context descriptors: their best yaw shift, no translation."""
+    yaw = np.radians(SCAN_CONTEXT.distance(place_a, place_b)[1])
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    return T
+
+
+def refine(
+    T_init: F64, cloud_a: CandidateCloud, cloud_b: CandidateCloud, cfg: VerifyConfig
+) -> tuple[F64, float, float, F64, str]:
+    """Coarse then fine GICP from ``T_init``: ``(T_a_b, error per inlier, inlier ratio,
+    information, reason)``."""
     if cloud_a.coarse is not None and cloud_b.coarse is not None:
         rough = gicp_align(
             cloud_a.coarse,
             cloud_b.coarse,
-            T_svd,
+            T_init,
             max_correspondence_distance=cfg.coarse_max_correspondence_distance,
             max_iterations=cfg.max_iterations,
             num_threads=cfg.num_threads,
@@ -305,9 +320,7 @@ def register_candidate(
         reason = _coarse_verdict(rough, cfg)
         if reason is not None:
             T_rough = rough.T_target_source if np.isfinite(rough.T_target_source).all() else _NAN4
-            return Registration(
-                used, T_svd, T_rough, rough.error_per_inlier, rough.inlier_ratio, _NAN6, reason
-            )
+            return T_rough, rough.error_per_inlier, rough.inlier_ratio, _NAN6, reason
         T_init = rough.T_target_source
     res = gicp_align(
         cloud_a.fine,
@@ -330,15 +343,42 @@ def register_candidate(
         reason = "gicp_error"
     else:
         reason = "accepted"
-    return Registration(
-        used,
-        T_svd,
-        T if finite else _NAN4,
-        res.error_per_inlier,
-        res.inlier_ratio,
-        info,
-        reason,
-    )
+    return T if finite else _NAN4, res.error_per_inlier, res.inlier_ratio, info, reason
+
+
+def register_candidate(
+    desc_a: KeyframeDescription,
+    desc_b: KeyframeDescription,
+    cloud_a: CandidateCloud,
+    cloud_b: CandidateCloud,
+    cfg: VerifyConfig,
+    places: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None,
+) -> Registration:
+    """Register one candidate from each of ``cfg.initial_guesses`` in turn (``places``: both
+    keyframes' Scan Context descriptors, needed by the ``scan_context`` guess) until one passes
+    the per-candidate checks; returns that one, else the first tried."""
+    src, dst = best_correspondences(desc_a, desc_b, cfg.s)
+    T_svd, used = coarse_pose(src, dst, cfg)
+    first: Registration | None = None
+    for guess in cfg.initial_guesses:
+        if guess == "svd":
+            if T_svd is None:
+                continue
+            T_init = T_svd
+        else:
+            if places is None:
+                raise ValueError("the scan_context initial guess needs both Scan Contexts")
+            T_init = yaw_guess(*places)
+        T, error, ratio, info, reason = refine(T_init, cloud_a, cloud_b, cfg)
+        found = Registration(
+            used, T_svd if T_svd is not None else _NAN4, guess, T, error, ratio, info, reason
+        )
+        if reason == "accepted":
+            return found
+        first = first or found
+    if first is None:  # only the svd guess was asked for, and it had too few correspondences
+        return Registration(used, _NAN4, "svd", _NAN4, np.nan, np.nan, _NAN6, "svd")
+    return first
 
 
 def _finite(res: GicpResult) -> bool:
@@ -425,6 +465,9 @@ def verify_pair(
                 _get(a.clouds, ka, a, "clouds"),
                 _get(b.clouds, kb, b, "clouds"),
                 cfg,
+                (_get(a.places, ka, a, "Scan Contexts"), _get(b.places, kb, b, "Scan Contexts"))
+                if "scan_context" in cfg.initial_guesses
+                else None,
             )
         )
         if progress is not None:
@@ -456,6 +499,7 @@ def verify_pair(
             "T_a_b_svd": transforms_column(
                 np.stack([r.T_svd for r in regs]) if regs else np.zeros((0, 4, 4))
             ),
+            "initial_guess": pa.array([r.initial_guess for r in regs], pa.string()),
             "T_a_b": transforms_column(T),
             "gicp_error": pa.array([r.gicp_error for r in regs], pa.float64()),
             "inlier_ratio": pa.array([r.inlier_ratio for r in regs], pa.float64()),
@@ -533,7 +577,11 @@ def load_session_inputs(
         )
         for k, pts in zip(table["keyframe"].to_pylist(), table["points"], strict=True):
             clouds[int(k)] = prepare_cloud(points_of(pts), cfg)
-    return SessionInputs(session, kf, T, path_m, descriptions, clouds)
+    places: dict[int, NDArray[np.float32]] = {}
+    if needed and "scan_context" in cfg.initial_guesses:
+        ids = np.asarray(needed, np.int64)
+        places = dict(zip(needed, read_scan_contexts(work, session, ids), strict=True))
+    return SessionInputs(session, kf, T, path_m, descriptions, clouds, places)
 
 
 def _selected(table: pa.Table) -> pa.Table:

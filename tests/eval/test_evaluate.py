@@ -205,7 +205,11 @@ def build_scene(root: Path) -> Scene:
                 "model_id": ["fake-1"] * m,
                 "global_distance": pa.array([np.nan] * m, pa.float32()),
                 "inter_scan_distance": pa.array([r[2] for r in rows], pa.float32()),
+                "scan_context_distance": pa.array([np.nan] * m, pa.float32()),
                 "selected": [(r[0], r[1]) in {(2, 2), (5, 5), (0, 6)} for r in rows],
+                "selected_by": [
+                    "gmld" if (r[0], r[1]) in {(2, 2), (5, 5), (0, 6)} else None for r in rows
+                ],
             }
         )
 

@@ -115,7 +115,13 @@ def distances(table: pa.Table) -> dict[tuple[int, int], float]:
 
 
 CFG = CandidatesConfig(
-    s=64, threshold=0.8, prefilter="global", top_k=2, batch_pairs=3, block_keyframes=3
+    s=64,
+    threshold=0.8,
+    prefilter="global",
+    top_k=2,
+    batch_pairs=3,
+    block_keyframes=3,
+    scan_context_select=False,  # these sessions have descriptors but no clouds
 )
 
 
@@ -143,7 +149,11 @@ def test_distance_equals_brute_force(tmp_path: Path) -> None:
     write_descriptors(tmp_path, "b", b)
     for dtype in ("bfloat16", "float32"):
         cfg = CandidatesConfig(
-            prefilter="exhaustive", batch_pairs=3, block_keyframes=2, matmul_dtype=dtype
+            prefilter="exhaustive",
+            batch_pairs=3,
+            block_keyframes=2,
+            matmul_dtype=dtype,
+            scan_context_select=False,
         )
         table = candidates_for_pair(tmp_path, "a", "b", cfg)
         assert table.num_rows == len(a) * len(b)
@@ -167,7 +177,9 @@ def test_general_path_for_unnormalised_descriptors(tmp_path: Path) -> None:
     b = [np.abs(rng.standard_normal((150, 33))).astype(np.float32) * 20 for _ in range(3)]
     write_descriptors(tmp_path, "a", a, method="fpfh")
     write_descriptors(tmp_path, "b", b, method="fpfh")
-    cfg = CandidatesConfig(method="fpfh", s=100, prefilter="exhaustive", threshold=100.0)
+    cfg = CandidatesConfig(
+        method="fpfh", s=100, prefilter="exhaustive", threshold=100.0, scan_context_select=False
+    )
     table = candidates_for_pair(tmp_path, "b", "a", cfg)  # sessions come out sorted
     assert table["session_a"][0].as_py() == "a"
     got = table["inter_scan_distance"].to_numpy()
@@ -188,7 +200,7 @@ def test_near_identical_descriptors_stay_exact(tmp_path: Path) -> None:
     b = [unit(base + 0.01 * rng.standard_normal((290, DIM))) for _ in range(2)]
     write_descriptors(tmp_path, "a", a)
     write_descriptors(tmp_path, "b", b)
-    cfg = CandidatesConfig(s=64, prefilter="exhaustive")
+    cfg = CandidatesConfig(s=64, prefilter="exhaustive", scan_context_select=False)
     table = candidates_for_pair(tmp_path, "a", "b", cfg)
     want = [brute_force(a[i], b[j], 64) for i in range(2) for j in range(2)]
     np.testing.assert_allclose(table["inter_scan_distance"].to_numpy(), want, rtol=0, atol=2e-6)
@@ -365,3 +377,50 @@ def test_scan_context_prefilter_needs_the_keyframes_table(
     cfg = CFG.model_copy(update={"prefilter": "scan_context"})
     with pytest.raises(StageError, match=r"keyframes/s[ab]\.parquet.*gmld ingest"):
         candidates_for_pair(work, "sa", "sb", cfg)
+
+
+def test_scan_context_selection_finds_cloud_revisits(tmp_path: Path) -> None:
+    """Descriptors that match nothing, clouds with planted (yawed) revisits: the paper's rule
+    selects nothing below its threshold, the Scan Context rule selects the revisits; a new
+    Scan Context threshold only re-selects."""
+    rng = np.random.default_rng(8)
+    write_descriptors(tmp_path, "sa", random_keyframes(rng, 8))
+    write_descriptors(tmp_path, "sb", random_keyframes(rng, 7))
+    clouds_a = [_scene(rng) for _ in range(8)]
+    clouds_b = [_scene(rng) for _ in range(7)]
+    for i, j in PLANTED:
+        c, s = np.cos(0.7), np.sin(0.7)
+        clouds_b[j] = clouds_a[i] @ np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]], np.float32).T
+    _write_clouds(tmp_path, "sa", clouds_a)
+    _write_clouds(tmp_path, "sb", clouds_b)
+    cfg = CFG.model_copy(
+        update={
+            "prefilter": "exhaustive",
+            "threshold": 0.3,
+            "scan_context_select": True,
+            "scan_context_threshold": 0.2,
+        }
+    )
+    table = candidates_for_pair(tmp_path, "sa", "sb", cfg)
+    by = dict(
+        zip(
+            zip(table["keyframe_a"].to_pylist(), table["keyframe_b"].to_pylist(), strict=True),
+            table["selected_by"].to_pylist(),
+            strict=True,
+        )
+    )
+    assert {p for p, b in by.items() if b is not None} == PLANTED
+    assert {by[p] for p in PLANTED} == {"scan_context"}
+    sc = dict(zip(by, table["scan_context_distance"].to_pylist(), strict=True))
+    assert max(sc[p] for p in PLANTED) < 0.5 * min(d for p, d in sc.items() if p not in PLANTED)
+    run_candidates(tmp_path, ["sa", "sb"], cfg)
+    strict = run_candidates(
+        tmp_path, ["sa", "sb"], cfg.model_copy(update={"scan_context_threshold": 0.01})
+    )
+    assert [p.status for p in strict.pairs] == ["reselected"]
+    assert strict.selected == 0
+    off = candidates_for_pair(
+        tmp_path, "sa", "sb", cfg.model_copy(update={"scan_context_select": False})
+    )
+    assert not any(off["selected"].to_pylist())
+    assert np.isnan(off["scan_context_distance"].to_numpy(zero_copy_only=False)).all()

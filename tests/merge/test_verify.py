@@ -174,7 +174,9 @@ def build_scene(root: Path, share: float = 0.2, n_kp: int = 250) -> Scene:
             "model_id": ["fake-1"] * len(pairs),
             "global_distance": pa.array([np.nan] * len(pairs), pa.float32()),
             "inter_scan_distance": pa.array([0.1] * len(pairs), pa.float32()),
+            "scan_context_distance": pa.array([np.nan] * len(pairs), pa.float32()),
             "selected": [True] * 5 + [False],
+            "selected_by": ["gmld"] * 5 + [None],
         }
     )
     write_table("candidates", cands, candidates_path(work, "A", "B", METHOD))
@@ -244,7 +246,7 @@ def test_caching_by_key(scene: Scene) -> None:
 
 def test_plain_svd_fails_where_clique_succeeds(scene: Scene) -> None:
     cands = read_table("candidates", candidates_path(scene.work, "A", "B", METHOD))
-    cfg = VerifyConfig(correspondence_filter="none", pcm=False)
+    cfg = VerifyConfig(correspondence_filter="none", pcm=False, initial_guesses=("svd",))
     a = load_session_inputs(scene.work, "A", METHOD, [0, 1], cfg)
     b = load_session_inputs(scene.work, "B", METHOD, [0, 1], cfg)
     out = verify_pair(a, b, cands.slice(0, 2), cfg)
@@ -317,7 +319,7 @@ def test_coarse_stage_keeps_the_fine_result(scene: Scene) -> None:
     cands = read_table("candidates", candidates_path(scene.work, "A", "B", METHOD))
     fates = {}
     for coarse in (1.0, None):
-        cfg = VerifyConfig(coarse_voxel=coarse, pcm=False)
+        cfg = VerifyConfig(coarse_voxel=coarse, pcm=False, initial_guesses=("svd",))
         a = load_session_inputs(scene.work, "A", METHOD, range(4), cfg)
         b = load_session_inputs(scene.work, "B", METHOD, range(5), cfg)
         out = verify_pair(a, b, cands, cfg)
@@ -339,3 +341,31 @@ def test_coarse_stage_rejects_a_hopeless_start(scene: Scene) -> None:
     out = read_table("verification", verification_path(scene.work, "A", "B", METHOD))
     assert set(out["reason"].to_pylist()) <= {"svd", "gicp_failed", "distance", "inlier_ratio"}
     assert "inlier_ratio" in out["reason"].to_pylist()
+
+
+def test_scan_context_guess_registers_without_descriptor_matches(tmp_path: Path) -> None:
+    """Descriptors that match nothing (no true correspondence among the s best): the SVD start
+    fails, the Scan Context yaw start registers the true revisits; the unrelated pair stays
+    rejected, and with the SVD start alone nothing is accepted."""
+    hopeless = build_scene(tmp_path, share=0.0)
+    cands = read_table("candidates", candidates_path(hopeless.work, "A", "B", METHOD))
+    fates = {}
+    for guesses in (("svd", "scan_context"), ("svd",)):
+        cfg = VerifyConfig(pcm=False, initial_guesses=guesses)
+        a = load_session_inputs(hopeless.work, "A", METHOD, range(4), cfg)
+        b = load_session_inputs(hopeless.work, "B", METHOD, range(5), cfg)
+        out = verify_pair(a, b, cands, cfg)
+        fates[guesses] = out
+    both, svd_only = fates[("svd", "scan_context")], fates[("svd",)]
+    assert not any(svd_only["accepted"].to_pylist())
+    assert set(svd_only["initial_guess"].to_pylist()) == {"svd"}
+    pairs = list(zip(both["keyframe_a"].to_pylist(), both["keyframe_b"].to_pylist(), strict=True))
+    T = matrices_from_column(both["T_a_b"])
+    for i, pair in enumerate(pairs):
+        if pair == (0, 4):  # another city
+            assert not both["accepted"][i].as_py()
+            continue
+        assert both["reason"][i].as_py() == "accepted", pair
+        assert both["initial_guess"][i].as_py() == "scan_context"
+        dt, dr = _errors(T[i], hopeless.truth[pair])
+        assert dt < 0.05 and dr < 0.2
