@@ -1,13 +1,17 @@
 """Speed of the candidates stage (synthetic descriptors) and the prefilter's recall (real ones).
 
 Synthetic mode (default), SYNTHETIC DATA: writes descriptor files for two sessions x N keyframes
-(default 2000) of 1,400-1,600 random unit vectors x 256 each into a temporary work directory.
+(default 2000) of 1,400-1,600 random unit vectors x 256 each into a temporary work directory,
+with the Scan Context table the describe stage would have left beside them (random 20 x 60
+height grids; keyframes tables with one-point clouds, so nothing is recomputed from clouds).
 Every 4th keyframe j of session_b is a planted revisit of keyframe j of session_a (70 % of its
-keypoints again with small noise, the rest new); all other keyframes are unrelated. It times the
-stage with the global prefilter on all keyframes and exhaustively on a subset (--subset, both
-sessions' first keyframes), reports the planted matches found and the prefilter's agreement with
-exhaustive search on the subset, and prints Markdown rows with seconds. Random unit vectors are
-not real descriptors: the recall figures of this mode say little about real data.
+keypoints again with small noise, the rest new; its Scan Context turned by a random number of
+sectors, heights with 0.2 m noise); all other keyframes are unrelated. It times the stage with
+the default configuration (``--prefilter`` scan_context, Scan Context selection on) on all
+keyframes and exhaustively on a subset (--subset, both sessions' first keyframes), reports the
+planted matches found and the prefilter's agreement with exhaustive search on the subset, and
+prints Markdown rows with seconds. Random unit vectors are not real descriptors: the recall
+figures of this mode say little about real data.
 
 Real mode: --work DIR holding WORK/descriptors/<session>-<method>.parquet (from `gmld describe`).
 For two sessions (--sessions, default the first two) it scores exhaustively every keyframe of
@@ -50,7 +54,8 @@ from gmld_logs.stages.candidates import (
     select_candidates,
 )
 from gmld_logs.stages.describe import descriptors_path
-from gmld_logs.tables import TableWriter, points_column, read_table
+from gmld_logs.stages.scan_contexts import SCAN_CONTEXT, scan_context_path
+from gmld_logs.tables import TableWriter, points_column, read_table, write_table
 
 DIM = 256
 POOLINGS: tuple[Pooling, ...] = ("mean", "gem", "mean_max")
@@ -107,10 +112,70 @@ def _rows(session: str, start: int, descs: list[NDArray[np.float32]]) -> pa.Tabl
     )
 
 
+def _place(seed: int, session: int, index: int) -> NDArray[np.float32]:
+    """A synthetic Scan Context: heights 0-10 m in a random 60 % of the cells."""
+    rng = np.random.default_rng([seed, 10 + session, index])
+    shape = (SCAN_CONTEXT.rings, SCAN_CONTEXT.sectors)
+    return (rng.uniform(0, 10, shape) * (rng.random(shape) < 0.6)).astype(np.float32)
+
+
+def _place_revisit(seed: int, index: int) -> NDArray[np.float32]:
+    """Keyframe ``index`` of sa's Scan Context seen again: turned by a random whole number of
+    sectors, heights with 0.2 m noise where occupied."""
+    rng = np.random.default_rng([seed, 12, index])
+    source = _place(seed, 0, index)
+    turned = np.roll(source, int(rng.integers(SCAN_CONTEXT.sectors)), axis=1)
+    return np.where(turned > 0, turned + rng.normal(0, 0.2, turned.shape), 0).astype(np.float32)
+
+
+def write_synthetic_places(work: Path, name: str, index: int, keyframes: int, seed: int) -> None:
+    """Keyframes (a one-point cloud each) and their Scan Context table, in step, as the describe
+    stage leaves them, so the stage reads the synthetic descriptors instead of recomputing."""
+    planted = index == 1
+    places = [
+        _place_revisit(seed, k) if planted and k % 4 == 0 else _place(seed, index, k)
+        for k in range(keyframes)
+    ]
+    stamps = pa.array([10**9 * (k + 1) for k in range(keyframes)], pa.int64())
+    ids = pa.array(range(keyframes), pa.int32())
+    write_table(
+        "keyframes",
+        pa.table(
+            {
+                "session": [name] * keyframes,
+                "keyframe": ids,
+                "stamp_ns": stamps,
+                "sensor_frame": ["lidar"] * keyframes,
+                "T_odom_sensor": pa.array(
+                    list(np.tile(np.eye(4).reshape(-1), (keyframes, 1))), pa.list_(pa.float64(), 16)
+                ),
+                "num_points": pa.array([1] * keyframes, pa.int32()),
+                "points": points_column([np.zeros((1, 3), np.float32)] * keyframes),
+                "intensity": pa.nulls(keyframes, pa.list_(pa.float32())),
+            }
+        ),
+        work / "keyframes" / f"{name}.parquet",
+    )
+    flat = pa.array(np.concatenate([p.reshape(-1) for p in places]))
+    write_table(
+        "scan_context",
+        pa.table(
+            {
+                "session": [name] * keyframes,
+                "keyframe": ids,
+                "stamp_ns": stamps,
+                "descriptor": pa.FixedSizeListArray.from_arrays(flat, places[0].size),
+            }
+        ),
+        scan_context_path(work, name),
+    )
+
+
 def write_synthetic(work: Path, keyframes: int, seed: int = 0) -> set[tuple[int, int]]:
     """Two sessions ``sa``/``sb``; returns the planted (keyframe_a, keyframe_b) pairs."""
     planted = {(j, j) for j in range(0, keyframes, 4)}
     for index, name in enumerate(("sa", "sb")):
+        write_synthetic_places(work, name, index, keyframes, seed)
         writer = TableWriter("descriptors", descriptors_path(work, name, "gmld"))
         for k in range(keyframes):  # one row group per keyframe, as `gmld describe` writes
             revisit = index == 1 and (k, k) in planted
@@ -182,16 +247,32 @@ def _selected(
 
 
 def _subset(work: Path, out: Path, session: str, method: str, keep: NDArray[np.int64]) -> None:
-    """Copy the rows of keyframes ``keep`` (all when ``keep`` is None) to ``out``."""
-    reader = pq.ParquetFile(descriptors_path(work, session, method), pre_buffer=False)
+    """Copy the descriptor, keyframe and Scan Context rows of keyframes ``keep`` to ``out``."""
     wanted = pa.array(keep, pa.int32())
-    writer = TableWriter("descriptors", descriptors_path(out, session, method))
-    for batch in reader.iter_batches(batch_size=16):
-        part = pa.Table.from_batches([batch])
-        part = part.filter(pc.is_in(part["keyframe"], wanted))
-        if part.num_rows:
-            writer.write(part)
-    writer.close()
+    tables = [
+        (
+            "descriptors",
+            descriptors_path(work, session, method),
+            descriptors_path(out, session, method),
+        ),
+        (
+            "keyframes",
+            work / "keyframes" / f"{session}.parquet",
+            out / "keyframes" / f"{session}.parquet",
+        ),
+        ("scan_context", scan_context_path(work, session), scan_context_path(out, session)),
+    ]
+    for name, src, dst in tables:
+        if not src.exists():
+            continue
+        reader = pq.ParquetFile(src, pre_buffer=False)
+        writer = TableWriter(name, dst)
+        for batch in reader.iter_batches(batch_size=16):
+            part = pa.Table.from_batches([batch])
+            part = part.filter(pc.is_in(part["keyframe"], wanted))
+            if part.num_rows:
+                writer.write(part)
+        writer.close()
 
 
 def _row(cells: Sequence[object]) -> str:
@@ -297,7 +378,7 @@ def synthetic_mode(args: argparse.Namespace) -> None:
         planted = write_synthetic(work, n)
         gen = time.perf_counter() - t0
         for top_k in args.top_k:
-            cfg = CandidatesConfig(threshold=args.threshold, prefilter="global", top_k=top_k)
+            cfg = CandidatesConfig(threshold=args.threshold, prefilter=args.prefilter, top_k=top_k)
             t0, c0 = time.perf_counter(), _cpu_seconds()
             summary = run_candidates(work, ["sa", "sb"], cfg)
             stage, cpu = time.perf_counter() - t0, _cpu_seconds() - c0
@@ -309,7 +390,7 @@ def synthetic_mode(args: argparse.Namespace) -> None:
             )
             rows.append(
                 [
-                    f"global top_k={top_k}, {args.threads} threads",
+                    f"{args.prefilter} top_k={top_k}, {args.threads} threads",
                     f"2 x {n}",
                     summary.rows,
                     f"{stage:.1f}",
@@ -409,6 +490,12 @@ def main() -> None:
     parser.add_argument("--threshold", type=float, default=CandidatesConfig().threshold)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--tmp", type=Path, default=None, help="Synthetic: temp folder root.")
+    parser.add_argument(
+        "--prefilter",
+        default=CandidatesConfig().prefilter,
+        choices=["scan_context", "global"],
+        help="Synthetic: the prefilter timed (default: the stage's).",
+    )
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     if args.work is not None:

@@ -88,8 +88,10 @@ def print_merge_summary(console: Console, summary: Any, out: Path) -> None:
         table.add_row(s, str(summary.keyframes[s]), state)
     console.print(table)
     reasons = ", ".join(f"{k} {v}" for k, v in summary.reasons.items() if v and k != "accepted")
+    guesses = ", ".join(f"from {k} {v}" for k, v in summary.accepted_by.items() if v)
     console.print(
         f"loop closures: {summary.accepted} accepted of {summary.candidates} candidates"
+        + (f" ({guesses})" if guesses else "")
         + (f"; rejected: {reasons}" if reasons else "")
         + f"; scan-matching factors: {summary.scan_factors}"
     )

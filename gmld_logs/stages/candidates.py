@@ -188,6 +188,8 @@ class PairSummary:
     seconds: float
     #: seconds by step: load (stream descriptor files), prefilter, score (exact distances)
     timings: dict[str, float] = field(default_factory=dict)
+    #: selected pairs by rule: gmld, scan_context, both
+    selected_by: dict[str, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -206,6 +208,15 @@ class CandidatesSummary:
     def selected(self) -> int:
         """Loop-closure candidates (all files)."""
         return sum(p.selected for p in self.pairs)
+
+    @property
+    def selected_by(self) -> dict[str, int]:
+        """Loop-closure candidates by selection rule (gmld, scan_context, both)."""
+        total = {"gmld": 0, "scan_context": 0, "both": 0}
+        for p in self.pairs:
+            for rule, n in p.selected_by.items():
+                total[rule] = total.get(rule, 0) + n
+        return total
 
     @property
     def reused(self) -> list[tuple[str, str]]:
@@ -1240,6 +1251,12 @@ def prefilter_pairs(
     return result
 
 
+def _rules(table: pa.Table) -> dict[str, int]:
+    """Selected rows of a candidates table by selection rule."""
+    rules = [r for r in table["selected_by"].to_pylist() if r is not None]
+    return {rule: rules.count(rule) for rule in ("gmld", "scan_context", "both")}
+
+
 def session_pairs(sessions: Iterable[str], intra_session: bool) -> list[tuple[str, str]]:
     """Unordered session pairs (sorted), plus ``(s, s)`` when ``intra_session``."""
     names = sorted(set(sessions))
@@ -1281,8 +1298,11 @@ def run_candidates(
                 _write(table, path, key, cfg)
                 status = "reselected"
             selected = int(np.count_nonzero(table["selected"].to_numpy(zero_copy_only=False)))
+            seconds = time.perf_counter() - t0
             results.append(
-                PairSummary(a, b, path, table.num_rows, selected, status, time.perf_counter() - t0)
+                PairSummary(
+                    a, b, path, table.num_rows, selected, status, seconds, {}, _rules(table)
+                )
             )
         else:
             todo.append((a, b, path, key))
@@ -1300,7 +1320,17 @@ def run_candidates(
                 selected = int(np.count_nonzero(table["selected"].to_numpy(zero_copy_only=False)))
                 seconds = time.perf_counter() - t0
                 results.append(
-                    PairSummary(a, b, path, table.num_rows, selected, "computed", seconds, timings)
+                    PairSummary(
+                        a,
+                        b,
+                        path,
+                        table.num_rows,
+                        selected,
+                        "computed",
+                        seconds,
+                        timings,
+                        _rules(table),
+                    )
                 )
             loaded.sessions.clear()
     results.sort(key=lambda r: (r.session_a, r.session_b))

@@ -52,6 +52,7 @@ class MergeSummary:
     seconds: dict[str, float]
     reused: dict[str, list[str]] = field(default_factory=dict)
     outputs: dict[str, Path] = field(default_factory=dict)
+    accepted_by: dict[str, int] = field(default_factory=dict)  # loop closures by initial guess
 
 
 def make_describer(cfg: MergeConfig) -> Describer:
@@ -262,6 +263,8 @@ def run_merge(
         )
     metrics.add("candidates", "pairs_scored", cand.rows, "count")
     metrics.add("candidates", "selected", cand.selected, "count")
+    for rule, n in cand.selected_by.items():
+        metrics.add("candidates", f"selected_by/{rule}", n, "count")
     reused["candidates"] = [f"{a}+{b}" for a, b in cand.reused]
 
     with metrics.timed("verify"):
@@ -269,6 +272,8 @@ def run_merge(
     metrics.add("verify", "accepted", ver.accepted, "count")
     for reason, n in ver.reasons.items():
         metrics.add("verify", f"reason/{reason}", n, "count")
+    for guess, n in ver.accepted_by.items():
+        metrics.add("verify", f"accepted_by/{guess}", n, "count")
     reused["verify"] = [] if ver.pairs_reused == 0 else [f"{ver.pairs_reused} pairs"]
 
     loop_closures = loop_closure_table(work, names, method, cfg)
@@ -322,6 +327,7 @@ def run_merge(
         candidates=ver.candidates,
         accepted=ver.accepted,
         reasons=ver.reasons,
+        accepted_by=ver.accepted_by,
         scan_factors=result.num_scan_factors,
         seconds=seconds,
         reused=reused,

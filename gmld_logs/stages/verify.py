@@ -254,6 +254,7 @@ class VerifySummary:
     candidates: int = 0
     accepted: int = 0
     reasons: dict[str, int] = field(default_factory=dict)
+    accepted_by: dict[str, int] = field(default_factory=dict)  # accepted rows by initial guess
     seconds: float = 0.0  # everything, loading and preprocessing the clouds included
     seconds_registration: float = 0.0  # correspondences, SVD, GICP and PCM only
 
@@ -643,6 +644,17 @@ def write_verification(table: pa.Table, path: Path, key: str) -> None:
         pq.write_table(table.replace_schema_metadata(meta), tmp, **writer_options("verification"))
 
 
+def _accepted_guesses(table: pa.Table) -> list[str]:
+    """Initial guess of every accepted row of a verification table."""
+    return [
+        g
+        for g, ok in zip(
+            table["initial_guess"].to_pylist(), table["accepted"].to_pylist(), strict=True
+        )
+        if ok
+    ]
+
+
 def run_verify(
     work: Path,
     sessions: Iterable[str],
@@ -663,6 +675,7 @@ def run_verify(
         pairs = sorted(pairs + [(s, s) for s in names])
     summary = VerifySummary(pairs=len(pairs))
     reasons: Counter[str] = Counter()
+    guesses: Counter[str] = Counter()
     todo: list[tuple[str, str, pa.Table, str, Path]] = []
     for sa, sb in pairs:
         cpath = candidates_path(work, sa, sb, method)
@@ -678,6 +691,7 @@ def run_verify(
             summary.pairs_reused += 1
             summary.candidates += done.num_rows
             reasons.update(done["reason"].to_pylist())
+            guesses.update(_accepted_guesses(done))
             continue
         todo.append((sa, sb, _selected(cands), key, out))
     needed: dict[str, set[int]] = {}
@@ -711,11 +725,13 @@ def run_verify(
         summary.pairs_computed += 1
         summary.candidates += table.num_rows
         reasons.update(table["reason"].to_pylist())
+        guesses.update(_accepted_guesses(table))
         for session in {sa, sb}:  # free a session's clouds after its last pair
             uses[session] -= 1
             if uses[session] == 0:
                 loaded.pop(session, None)
     summary.reasons = {r: reasons.get(r, 0) for r in REASONS}
     summary.accepted = summary.reasons["accepted"]
+    summary.accepted_by = {g: guesses.get(g, 0) for g in ("svd", "scan_context")}
     summary.seconds = time.perf_counter() - start
     return summary
