@@ -95,6 +95,15 @@ CASES: dict[str, Case] = {
             ),
         ),
         Case(
+            "kitti00-2m",
+            "The kitti00 logs with a keyframe every 2 m: 4 x about 500 keyframes (the speed "
+            "target of issue 5; about 45 minutes on 2 cores)",
+            _sessions(KITTI, 4),
+            f"{KITTI}/ground_truth/ground_truth.parquet",
+            "pipelines/bench/kitti00-2m.yaml",
+            needs="`tools/bench.py run kitti00` (its logs)",
+        ),
+        Case(
             "demo",
             "`gmld demo` (3 simulated sessions made on the fly, seed 39; all of it timed)",
             (),
@@ -498,6 +507,9 @@ def table_time(runs: Sequence[Run]) -> list[str]:
     return lines
 
 
+SELECTION_RULES = ("gmld", "scan_context", "both")
+
+
 def verification_reasons(runs: Sequence[Run]) -> list[str]:
     reasons = REASONS
     lines = [
@@ -509,6 +521,40 @@ def verification_reasons(runs: Sequence[Run]) -> list[str]:
         total = sum(c for c in counts if c is not None)
         lines.append(f"| {r.label} | {total:.0f} | " + " | ".join(fmt(c, 0) for c in counts) + " |")
     return lines
+
+
+def selection_and_starts(runs: Sequence[Run]) -> list[str]:
+    """Candidates by selection rule, loop closures by the GICP start that registered them."""
+    lines = [
+        "| case | selected by GMLD distance only (loop closures) | by Scan Context only | "
+        "by both | loop closures from the SVD start | from the Scan Context yaw start |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        cells: list[object] = []
+        closures = _closures_by_rule(RUNS / r.case.name)
+        for rule in SELECTION_RULES:
+            n = r.merge.get("candidates", f"selected_by/{rule}")
+            cells.append("-" if n is None else f"{n:.0f} ({closures.get(rule, '-')})")
+        cells += [
+            fmt(r.merge.get("verify", f"accepted_by/{x}"), 0) for x in ("svd", "scan_context")
+        ]
+        lines.append(f"| {r.label} | " + " | ".join(str(c) for c in cells) + " |")
+    return lines
+
+
+def _closures_by_rule(out: Path) -> dict[str, int]:
+    """Accepted loop closures of a merge output by the selection rule of their candidate."""
+    cands, ver = out / "candidates.parquet", out / "verification.parquet"
+    if not (cands.exists() and ver.exists()):
+        return {}
+    keys = ["session_a", "keyframe_a", "session_b", "keyframe_b"]
+    selected = pl.read_parquet(cands)
+    if "selected_by" not in selected.columns:
+        return {}
+    accepted = pl.read_parquet(ver, columns=[*keys, "accepted"]).filter(pl.col("accepted"))
+    rules = accepted.join(selected.select(*keys, "selected_by"), on=keys, how="left")
+    return {str(k): int(v) for k, v in rules.group_by("selected_by").len().iter_rows()}
 
 
 def produced_by(runs: Sequence[Run]) -> str:
@@ -578,6 +624,18 @@ def report() -> str:
         "### Verification: every candidate's fate",
         "",
         *verification_reasons(runs),
+        "",
+        produced_by(runs),
+        "",
+        "### Where the loop closures come from",
+        "",
+        "The candidates stage selects per keyframe its best pair by GMLD inter-scan distance "
+        "(the paper's rule) and its best by Scan Context distance; verify starts GICP from the "
+        "clique SVD of the descriptor correspondences and, when that fails, from the Scan "
+        "Context yaw (`selected_by` in candidates.parquet, `initial_guess` in "
+        "verification.parquet). A run made before these columns existed shows dashes.",
+        "",
+        *selection_and_starts(runs),
         "",
         produced_by(runs),
         "",
