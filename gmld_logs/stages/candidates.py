@@ -121,6 +121,13 @@ class CandidatesConfig(BaseModel):
     ``global`` (whose top 10 held a true match for only 29 %): with today's weak learned
     descriptors, the ring keys' rejection of look-alikes is what helps.
 
+    ``scan_context_select``: each keyframe also keeps its retrieved pair of smallest Scan Context
+    distance below ``scan_context_threshold`` (``selected_by`` says which rule picked a pair).
+    On the session-4 KITTI 00 benchmark the 695 pairs only the GMLD rule picked gave 1 loop
+    closure, the 82 only Scan Context picked 24, the 25 both picked 15: with today's weakly
+    trained descriptors the Scan Context rule finds the revisits, the learned descriptors then
+    register them (``docs/benchmarks.md``). ``false`` keeps the paper's rule alone.
+
     ``pooling`` (global descriptor of the ``global`` prefilter): on the same data ``gem`` kept the
     exhaustive best match of 98.3 % of session_a keyframes at ``top_k`` 10 (``mean`` 97.5 %,
     ``mean_max`` 97.5 %; all 100 % at 20); measure larger sessions with
