@@ -95,12 +95,12 @@ CASES: dict[str, Case] = {
             ),
         ),
         Case(
-            "kitti00-2m",
-            "The kitti00 logs with a keyframe every 2 m: 4 x about 500 keyframes (the speed "
-            "target of issue 5; about 45 minutes on 2 cores)",
+            "kitti00-all",
+            "Every cloud of the kitti00 logs as a keyframe (one per 2 m): 513 + 511 + 382 + 578 "
+            "keyframes, the 4 x 500 speed target of issue 5 (about an hour on 2 cores)",
             _sessions(KITTI, 4),
             f"{KITTI}/ground_truth/ground_truth.parquet",
-            "pipelines/bench/kitti00-2m.yaml",
+            "pipelines/bench/kitti00-all.yaml",
             needs="`tools/bench.py run kitti00` (its logs)",
         ),
         Case(
@@ -130,6 +130,15 @@ CASES: dict[str, Case] = {
             "Real BALM pair (../shared/data/balm_realworld)",
             (f"{BALM}/session_a.mcap", f"{BALM}/session_b"),
             f"{BALM}/ground_truth.csv",
+            max_pairs=60,
+        ),
+        Case(
+            "balm-refined",
+            "The BALM pair with odometry sigmas of 1 mm / 0.01 deg per edge: its poses are its "
+            "refined trajectory (pipelines/bench/balm-refined.yaml)",
+            (f"{BALM}/session_a.mcap", f"{BALM}/session_b"),
+            f"{BALM}/ground_truth.csv",
+            "pipelines/bench/balm-refined.yaml",
             max_pairs=60,
         ),
         Case(

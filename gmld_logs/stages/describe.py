@@ -8,7 +8,7 @@ kept only for the same keyframe index and cloud stamp (a re-ingested log may ren
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -19,9 +19,9 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
-from gmld_logs.errors import StageError
+from gmld_logs.errors import SchemaError, StageError
 from gmld_logs.stages.scan_contexts import ScanContextWriter
-from gmld_logs.tables import TableWriter, points_column, points_of, read_table
+from gmld_logs.tables import TableWriter, check_table, points_column, points_of, read_table
 
 Progress = Callable[[int, int], None]
 
@@ -137,9 +137,24 @@ def describe_session(
     return new, done - new
 
 
-def read_descriptions(path: Path) -> list[tuple[int, KeyframeDescription]]:
-    """``(keyframe, description)`` for every row of a descriptors table."""
-    table = read_table("descriptors", path)
+def read_descriptions(
+    path: Path, keyframes: Iterable[int] | None = None
+) -> list[tuple[int, KeyframeDescription]]:
+    """``(keyframe, description)`` for every row of a descriptors table (only the rows of
+    ``keyframes`` when given: the others are not decoded)."""
+    if keyframes is None:
+        table = read_table("descriptors", path)
+    else:
+        wanted = sorted({int(k) for k in keyframes})
+        if not wanted:
+            return []
+        try:
+            table = pq.read_table(path, filters=[("keyframe", "in", wanted)])
+        except (OSError, pa.ArrowInvalid) as err:
+            raise SchemaError(
+                f"{path}: cannot read descriptors ({err}); re-run `gmld describe`"
+            ) from err
+        table = check_table("descriptors", table)
     out = []
     for row in range(table.num_rows):
         n = table["num_keypoints"][row].as_py()

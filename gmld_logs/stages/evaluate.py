@@ -81,9 +81,9 @@ from gmld_logs.eval.trajectory import (
     multi_session_ate,
 )
 from gmld_logs.geometry import se3
-from gmld_logs.stages.describe import KeyframeDescription, descriptors_path
+from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
 from gmld_logs.stages.metrics import Metrics
-from gmld_logs.tables import check_table, matrices_from_column, points_of, read_table
+from gmld_logs.tables import matrices_from_column, points_of, read_table
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -372,38 +372,10 @@ def iter_clouds(work: Path, session: str) -> Iterator[tuple[int, F32]]:
 def read_descriptions_of(
     work: Path, session: str, method: str, keyframes: Sequence[int]
 ) -> dict[int, KeyframeDescription]:
-    """Descriptions of some keyframes (only their rows are read), as ``read_descriptions``."""
-    path = descriptors_path(work, session, method)
-    if not len(keyframes):
-        return {}
-    try:
-        table = pq.read_table(path, filters=[("keyframe", "in", [int(k) for k in keyframes])])
-    except (OSError, pa.ArrowInvalid) as err:
-        raise SchemaError(
-            f"{path}: cannot read descriptors ({err}); re-run `gmld describe`"
-        ) from err
-    table = check_table("descriptors", table)
-    out: dict[int, KeyframeDescription] = {}
-    for row in range(table.num_rows):
-        n = int(table["num_keypoints"][row].as_py())
-        dim = int(table["descriptor_dim"][row].as_py())
-
-        def values(col: str, row: int = row) -> F32:
-            arr = table[col][row].values
-            while pa.types.is_nested(arr.type):
-                arr = arr.flatten()
-            return np.asarray(arr.to_numpy(), np.float32)
-
-        out[int(table["keyframe"][row].as_py())] = KeyframeDescription(
-            values("keypoints").reshape(n, 3),
-            values("descriptors").reshape(n, dim),
-            values("covariances").reshape(n, 3, 3),
-            values("normals").reshape(n, 3),
-        )
-    return out
+    """Descriptions of some keyframes (only their rows are read)."""
+    return dict(read_descriptions(descriptors_path(work, session, method), keyframes))
 
 
-# --------------------------------------------------------------------------- metrics helpers
 def _add_rows(metrics: Metrics, rows: Sequence[Mapping[str, Any]], suffix: str = "") -> None:
     for r in rows:
         metrics.add(

@@ -117,6 +117,12 @@ class VerifyConfig(BaseModel):
     min_correspondences: int = Field(
         6, ge=3, description="Fewer consistent correspondences: rejected (svd)."
     )
+    max_loaded_keyframes: int = Field(
+        384,
+        ge=2,
+        description="Keyframes of a session pair held prepared at once (clouds, descriptors): "
+        "about 10 MB each for HDL-64E; bounds memory, not results.",
+    )
     initial_guesses: tuple[InitialGuess, ...] = Field(
         ("svd", "scan_context"),
         min_length=1,
@@ -457,6 +463,21 @@ def verify_pair(
     sel = candidates.filter(pc.equal(candidates["selected"], True))
     kf_a = np.asarray(sel["keyframe_a"].to_numpy(), np.int64)
     kf_b = np.asarray(sel["keyframe_b"].to_numpy(), np.int64)
+    regs = register_rows(a, b, kf_a, kf_b, cfg, progress)
+    return verification_table(a, b, sel, regs, cfg)
+
+
+def register_rows(
+    a: SessionInputs,
+    b: SessionInputs,
+    kf_a: NDArray[np.int64],
+    kf_b: NDArray[np.int64],
+    cfg: VerifyConfig,
+    progress: Progress | None = None,
+    offset: int = 0,
+    total: int | None = None,
+) -> list[Registration]:
+    """:func:`register_candidate` for the keyframe pairs ``(kf_a[i], kf_b[i])``."""
     regs: list[Registration] = []
     for n, (ka, kb) in enumerate(zip(kf_a.tolist(), kf_b.tolist(), strict=True)):
         regs.append(
@@ -472,7 +493,21 @@ def verify_pair(
             )
         )
         if progress is not None:
-            progress(n + 1, len(kf_a))
+            progress(offset + n + 1, total if total is not None else len(kf_a))
+    return regs
+
+
+def verification_table(
+    a: SessionInputs,
+    b: SessionInputs,
+    sel: pa.Table,
+    regs: list[Registration],
+    cfg: VerifyConfig,
+) -> pa.Table:
+    """PCM over the registrations ``regs`` of the selected rows ``sel``, then their table
+    (``a``/``b`` need only their odometry here)."""
+    kf_a = np.asarray(sel["keyframe_a"].to_numpy(), np.int64)
+    kf_b = np.asarray(sel["keyframe_b"].to_numpy(), np.int64)
     reasons = np.array([r.reason for r in regs], dtype=object)
     T = np.stack([r.T for r in regs]) if regs else np.zeros((0, 4, 4))
     info = np.stack([r.information for r in regs]) if regs else np.zeros((0, 6, 6))
@@ -569,7 +604,7 @@ def load_session_inputs(
             f"{desc_path}: no such descriptors table; run `gmld merge` (describe stage) first"
         )
     wanted = set(needed)
-    descriptions = {k: d for k, d in read_descriptions(desc_path) if k in wanted}
+    descriptions = {k: d for k, d in read_descriptions(desc_path, needed) if k in wanted}
     clouds: dict[int, CandidateCloud] = {}
     if needed:
         path = _keyframes_path(work, session)
@@ -610,7 +645,7 @@ def pair_key(
         {
             "stage": _KEY_VERSION,
             "schema": schema_version(),
-            "config": cfg.model_dump(mode="json"),
+            "config": cfg.model_dump(mode="json", exclude={"max_loaded_keyframes"}),
             "candidates_key": meta.get(b"gmld.key", b"").decode(),
             "candidates": _digest(
                 np.asarray(sel["keyframe_a"].to_numpy(), np.int64),
@@ -642,6 +677,79 @@ def write_verification(table: pa.Table, path: Path, key: str) -> None:
     meta[b"gmld.key"] = key.encode()
     with atomic_path(path) as tmp:
         pq.write_table(table.replace_schema_metadata(meta), tmp, **writer_options("verification"))
+
+
+def _blocks(
+    kf_a: NDArray[np.int64], kf_b: NDArray[np.int64], intra: bool, limit: int
+) -> list[tuple[int, int]]:
+    """Consecutive row ranges whose keyframes (of both sessions together; one session when
+    ``intra``) number at most ``limit`` (a single row always fits)."""
+    blocks: list[tuple[int, int]] = []
+    lo = 0
+    held_a: set[int] = set()
+    held_b: set[int] = set()
+    for i, (ka, kb) in enumerate(zip(kf_a.tolist(), kf_b.tolist(), strict=True)):
+        side_b = held_a if intra else held_b
+        grow = int(ka not in held_a) + int(kb not in side_b and not (intra and kb == ka))
+        size = len(held_a) + (0 if intra else len(held_b))
+        if i > lo and size + grow > limit:
+            blocks.append((lo, i))
+            lo = i
+            held_a, held_b = set(), set()
+            side_b = held_a if intra else held_b
+        held_a.add(ka)
+        side_b.add(kb)
+    if len(kf_a) > lo:
+        blocks.append((lo, len(kf_a)))
+    return blocks
+
+
+class _Held:
+    """The prepared keyframes (descriptions, clouds, Scan Contexts) of one session pair's
+    current block of candidates; those the next block does not need are dropped, only the
+    missing ones are loaded."""
+
+    def __init__(self, work: Path, method: str, cfg: VerifyConfig) -> None:
+        self.work, self.method, self.cfg = work, method, cfg
+        self._base: dict[str, SessionInputs] = {}
+        self._desc: dict[str, dict[int, KeyframeDescription]] = {}
+        self._clouds: dict[str, dict[int, CandidateCloud]] = {}
+        self._places: dict[str, dict[int, NDArray[np.float32]]] = {}
+
+    def odometry(self, session: str) -> SessionInputs:
+        """The session's odometry (and whatever it holds now)."""
+        if session not in self._base:
+            self._base[session] = load_session_inputs(self.work, session, self.method, [], self.cfg)
+            self._desc[session], self._clouds[session], self._places[session] = {}, {}, {}
+        base = self._base[session]
+        return SessionInputs(
+            session,
+            base.keyframes,
+            base.T_odom_sensor,
+            base.path_m,
+            self._desc[session],
+            self._clouds[session],
+            self._places[session],
+        )
+
+    def hold(
+        self, sa: str, kf_a: NDArray[np.int64], sb: str, kf_b: NDArray[np.int64]
+    ) -> tuple[SessionInputs, SessionInputs]:
+        """Inputs holding exactly the keyframes of one block."""
+        need: dict[str, set[int]] = {sa: set(kf_a.tolist())}
+        need.setdefault(sb, set()).update(kf_b.tolist())
+        for session, keys in need.items():
+            self.odometry(session)
+            for store in (self._desc[session], self._clouds[session], self._places[session]):
+                for k in [k for k in store if k not in keys]:
+                    del store[k]
+            missing = sorted(keys - set(self._clouds[session]))
+            if missing:
+                got = load_session_inputs(self.work, session, self.method, missing, self.cfg)
+                self._desc[session].update(got.descriptions)
+                self._clouds[session].update(got.clouds)
+                self._places[session].update(got.places)
+        return self.odometry(sa), self.odometry(sb)
 
 
 def _accepted_guesses(table: pa.Table) -> list[str]:
@@ -694,31 +802,22 @@ def run_verify(
             guesses.update(_accepted_guesses(done))
             continue
         todo.append((sa, sb, _selected(cands), key, out))
-    needed: dict[str, set[int]] = {}
-    uses: Counter[str] = Counter()
-    for sa, sb, sel, _, _ in todo:
-        needed.setdefault(sa, set()).update(sel["keyframe_a"].to_pylist())
-        needed.setdefault(sb, set()).update(sel["keyframe_b"].to_pylist())
-        uses.update({sa, sb})
     total = sum(t[2].num_rows for t in todo)
-    loaded: dict[str, SessionInputs] = {}
     done_rows = 0
-
-    def inputs(session: str) -> SessionInputs:
-        if session not in loaded:
-            loaded[session] = load_session_inputs(work, session, method, needed[session], cfg)
-        return loaded[session]
-
     for sa, sb, sel, key, out in todo:
-        a, b = inputs(sa), inputs(sb)  # loading is not registration time
+        held = _Held(work, method, cfg)
+        kf_a = np.asarray(sel["keyframe_a"].to_numpy(), np.int64)
+        kf_b = np.asarray(sel["keyframe_b"].to_numpy(), np.int64)
+        regs: list[Registration] = []
+        for lo, hi in _blocks(kf_a, kf_b, sa == sb, cfg.max_loaded_keyframes):
+            a, b = held.hold(sa, kf_a[lo:hi], sb, kf_b[lo:hi])  # loading is not registration
+            t0 = time.perf_counter()
+            regs += register_rows(
+                a, b, kf_a[lo:hi], kf_b[lo:hi], cfg, progress, done_rows + lo, total
+            )
+            summary.seconds_registration += time.perf_counter() - t0
         t0 = time.perf_counter()
-        offset = done_rows
-
-        def step(n: int, _total: int, offset: int = offset) -> None:
-            if progress is not None:
-                progress(offset + n, total)
-
-        table = verify_pair(a, b, sel, cfg, step)
+        table = verification_table(held.odometry(sa), held.odometry(sb), sel, regs, cfg)
         summary.seconds_registration += time.perf_counter() - t0
         done_rows += sel.num_rows
         write_verification(table, out, key)
@@ -726,10 +825,6 @@ def run_verify(
         summary.candidates += table.num_rows
         reasons.update(table["reason"].to_pylist())
         guesses.update(_accepted_guesses(table))
-        for session in {sa, sb}:  # free a session's clouds after its last pair
-            uses[session] -= 1
-            if uses[session] == 0:
-                loaded.pop(session, None)
     summary.reasons = {r: reasons.get(r, 0) for r in REASONS}
     summary.accepted = summary.reasons["accepted"]
     summary.accepted_by = {g: guesses.get(g, 0) for g in ("svd", "scan_context")}

@@ -18,6 +18,7 @@ from gmld_logs.geometry import se3
 from gmld_logs.stages.describe import KeyframeDescription, describe_session
 from gmld_logs.stages.verify import (
     VerifyConfig,
+    _blocks,
     candidates_path,
     load_session_inputs,
     run_verify,
@@ -369,3 +370,33 @@ def test_scan_context_guess_registers_without_descriptor_matches(tmp_path: Path)
         assert both["initial_guess"][i].as_py() == "scan_context"
         dt, dr = _errors(T[i], hopeless.truth[pair])
         assert dt < 0.05 and dr < 0.2
+
+
+def test_blocks_bound_the_keyframes_held() -> None:
+    ka = np.array([0, 0, 1, 2, 3, 3, 4, 5])
+    kb = np.array([7, 8, 7, 9, 1, 2, 3, 3])
+    blocks = _blocks(ka, kb, False, 4)
+    assert blocks[0][0] == 0 and blocks[-1][1] == len(ka)
+    assert all(hi == lo2 for (_, hi), (lo2, _) in zip(blocks, blocks[1:], strict=False))
+    for lo, hi in blocks:
+        assert len(set(ka[lo:hi])) + len(set(kb[lo:hi])) <= 4
+    assert _blocks(ka, kb, False, 1) == [(i, i + 1) for i in range(len(ka))]  # one row fits
+    intra = _blocks(np.array([0, 1, 1]), np.array([1, 2, 3]), True, 3)
+    assert intra == [(0, 2), (2, 3)]  # keyframes {0, 1, 2}, then {1, 3}
+
+
+def test_small_blocks_give_the_same_verification(scene: Scene) -> None:
+    """Holding two keyframes at a time changes memory, not results (nor the cache key)."""
+    whole = run_verify(scene.work, ["A", "B"], VerifyConfig(), METHOD)
+    path = verification_path(scene.work, "A", "B", METHOD)
+    first = read_table("verification", path)
+    key = stored_key(path)
+    path.unlink()
+    small = run_verify(scene.work, ["A", "B"], VerifyConfig(max_loaded_keyframes=2), METHOD)
+    again = read_table("verification", path)
+    assert stored_key(path) == key
+    assert (small.accepted, small.reasons) == (whole.accepted, whole.reasons)
+    assert again["reason"].to_pylist() == first["reason"].to_pylist()
+    np.testing.assert_allclose(
+        matrices_from_column(again["T_a_b"]), matrices_from_column(first["T_a_b"]), atol=1e-9
+    )

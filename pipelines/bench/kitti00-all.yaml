@@ -1,0 +1,6 @@
+# The speed benchmark of issue 5: every cloud of the KITTI 00-trajectory sessions as a keyframe
+# (the simulator wrote one every 2 m): 513 + 511 + 382 + 578 = 1,984 keyframes, about 4 x 500,
+# merged end to end (`tools/bench.py run kitti00-all`).
+merge:
+  ingest:
+    keyframe_distance: null
