@@ -110,9 +110,7 @@ class ScanContextWriter:
 
 def _keyframe_stamps(path: Path) -> dict[int, int]:
     table = pq.read_table(path, columns=["keyframe", "stamp_ns"])
-    return dict(
-        zip(table["keyframe"].to_pylist(), table["stamp_ns"].to_pylist(), strict=True)
-    )
+    return dict(zip(table["keyframe"].to_pylist(), table["stamp_ns"].to_pylist(), strict=True))
 
 
 def ensure_scan_contexts(work: Path, session: str) -> int:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import itertools
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -377,7 +378,7 @@ def test_blocks_bound_the_keyframes_held() -> None:
     kb = np.array([7, 8, 7, 9, 1, 2, 3, 3])
     blocks = _blocks(ka, kb, False, 4)
     assert blocks[0][0] == 0 and blocks[-1][1] == len(ka)
-    assert all(hi == lo2 for (_, hi), (lo2, _) in zip(blocks, blocks[1:], strict=False))
+    assert all(hi == lo2 for (_, hi), (lo2, _) in itertools.pairwise(blocks))
     for lo, hi in blocks:
         assert len(set(ka[lo:hi])) + len(set(kb[lo:hi])) <= 4
     assert _blocks(ka, kb, False, 1) == [(i, i + 1) for i in range(len(ka))]  # one row fits
