@@ -40,6 +40,7 @@ merge:
     consistency_tau: 1.0  # Length consistency tolerance |d_a - d_b| (m).
     clique_exact_limit: 100  # Max clique: exact search up to this many vertices after pruning.
     min_correspondences: 6  # Fewer consistent correspondences: rejected (svd).
+    max_loaded_keyframes: 160  # Keyframes of a session pair held prepared at once (GICP clouds, descriptors): 384 held 15-18 GB of HDL-64E keyframes (kitti00-all); bounds memory, not results.
     initial_guesses: [svd, scan_context]  # GICP starts tried in turn until one passes: svd (descriptor correspondences, the paper) and scan_context (the Scan Context yaw, no translation).
     coarse_voxel: 1.0  # Voxel of the coarse GICP (m); null: no coarse stage.
     coarse_max_correspondence_distance: 2.0  # Coarse GICP correspondence distance (m).

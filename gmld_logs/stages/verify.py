@@ -118,10 +118,11 @@ class VerifyConfig(BaseModel):
         6, ge=3, description="Fewer consistent correspondences: rejected (svd)."
     )
     max_loaded_keyframes: int = Field(
-        384,
+        160,
         ge=2,
-        description="Keyframes of a session pair held prepared at once (clouds, descriptors): "
-        "about 10 MB each for HDL-64E; bounds memory, not results.",
+        description="Keyframes of a session pair held prepared at once (GICP clouds, "
+        "descriptors): 384 held 15-18 GB of HDL-64E keyframes (kitti00-all); bounds memory, "
+        "not results.",
     )
     initial_guesses: tuple[InitialGuess, ...] = Field(
         ("svd", "scan_context"),
