@@ -30,7 +30,8 @@ def scan_context_path(work: Path, session: str) -> Path:
     return work / "scan_context" / f"{session}.parquet"
 
 
-def _keyframes_path(work: Path, session: str) -> Path:
+def keyframes_path(work: Path, session: str) -> Path:
+    """A session's keyframes table; ``StageError`` (run ingest) when it is missing."""
     path = work / "keyframes" / f"{session}.parquet"
     if not path.is_file():
         raise StageError(f"{path}: no such keyframes table; run `gmld ingest` first")
@@ -115,7 +116,7 @@ def _keyframe_stamps(path: Path) -> dict[int, int]:
 
 def ensure_scan_contexts(work: Path, session: str) -> int:
     """Bring ``session``'s table in step with its keyframes; returns how many were computed."""
-    kf_path = _keyframes_path(work, session)
+    kf_path = keyframes_path(work, session)
     stored = _stored(scan_context_path(work, session))
     wanted = _keyframe_stamps(kf_path)
     if all(k in stored and stored[k][0] == t for k, t in wanted.items()) and len(stored) == len(
@@ -152,7 +153,7 @@ def read_scan_contexts(
     missing = [int(k) for k in keyframes if int(k) not in stored]
     if missing:
         raise StageError(
-            f"{_keyframes_path(work, session)}: keyframe {missing[0]} has no cloud; run "
+            f"{keyframes_path(work, session)}: keyframe {missing[0]} has no cloud; run "
             "`gmld merge` again (ingest and the later stages are out of step)"
         )
     out = np.zeros((len(keyframes), SCAN_CONTEXT.rings, SCAN_CONTEXT.sectors), np.float32)

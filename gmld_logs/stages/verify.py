@@ -60,7 +60,7 @@ from gmld_logs.geometry.gicp import (
     preprocess,
 )
 from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
-from gmld_logs.stages.scan_contexts import SCAN_CONTEXT, read_scan_contexts
+from gmld_logs.stages.scan_contexts import SCAN_CONTEXT, keyframes_path, read_scan_contexts
 from gmld_logs.tables import (
     atomic_path,
     check_table,
@@ -571,16 +571,9 @@ def verification_path(work: Path, session_a: str, session_b: str, method: str) -
     return work / "verification" / f"{session_a}__{session_b}-{method}.parquet"
 
 
-def _keyframes_path(work: Path, session: str) -> Path:
-    path = work / "keyframes" / f"{session}.parquet"
-    if not path.exists():
-        raise StageError(f"{path}: no such keyframes table; run `gmld ingest` first")
-    return path
-
-
 def _odometry(work: Path, session: str) -> tuple[NDArray[np.int64], F64, NDArray[np.int64]]:
     """Sorted keyframes, their ``T_odom_sensor`` and stamps."""
-    path = _keyframes_path(work, session)
+    path = keyframes_path(work, session)
     try:
         table = pq.read_table(path, columns=["keyframe", "stamp_ns", "T_odom_sensor"])
     except (OSError, pa.ArrowInvalid, KeyError) as err:
@@ -608,7 +601,7 @@ def load_session_inputs(
     descriptions = {k: d for k, d in read_descriptions(desc_path, needed) if k in wanted}
     clouds: dict[int, CandidateCloud] = {}
     if needed:
-        path = _keyframes_path(work, session)
+        path = keyframes_path(work, session)
         table = pq.read_table(
             path, columns=["keyframe", "points"], filters=[("keyframe", "in", needed)]
         )
