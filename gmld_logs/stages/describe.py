@@ -20,7 +20,7 @@ import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
 from gmld_logs.errors import SchemaError, StageError
-from gmld_logs.stages.scan_contexts import ScanContextWriter
+from gmld_logs.stages.scan_contexts import ScanContextWriter, keyframe_clouds
 from gmld_logs.tables import TableWriter, check_table, points_column, points_of, read_table
 
 Progress = Callable[[int, int], None]
@@ -96,38 +96,29 @@ def describe_session(
         raise StageError(f"{kf_path}: no such keyframes table; run `gmld ingest` first")
     out = descriptors_path(work, session, describer.method)
     previous = _previous(out, describer.model_id)
-    keyframes = pq.ParquetFile(kf_path)
-    total = keyframes.metadata.num_rows
+    total = pq.ParquetFile(kf_path).metadata.num_rows
     writer = TableWriter("descriptors", out)
     places = ScanContextWriter(work, session)
     done = new = 0
     try:
-        for batch in keyframes.iter_batches(
-            columns=["keyframe", "stamp_ns", "points"], batch_size=16
-        ):
-            for keyframe, stamp, pts in zip(
-                batch["keyframe"].to_pylist(),
-                batch["stamp_ns"].to_pylist(),
-                batch["points"],
-                strict=True,
-            ):
-                kept = previous.get(keyframe)
-                if kept is None or kept["stamp_ns"][0].as_py() != stamp:
-                    kept = None
-                placed = places.has(keyframe, stamp)
-                if kept is not None:
-                    writer.write(kept)
-                if kept is None or not placed:  # decode the cloud only when it is needed
-                    points = points_of(pts)
-                    if not placed:
-                        places.add(keyframe, stamp, points)
-                    if kept is None:
-                        found = describer.describe(points)
-                        writer.write(_row(session, keyframe, stamp, describer, found))
-                        new += 1
-                done += 1
-                if progress is not None:
-                    progress(done, total)
+        for keyframe, stamp, pts in keyframe_clouds(kf_path):
+            kept = previous.get(keyframe)
+            if kept is None or kept["stamp_ns"][0].as_py() != stamp:
+                kept = None
+            placed = places.has(keyframe, stamp)
+            if kept is not None:
+                writer.write(kept)
+            if kept is None or not placed:  # decode the cloud only when it is needed
+                points = points_of(pts)
+                if not placed:
+                    places.add(keyframe, stamp, points)
+                if kept is None:
+                    found = describer.describe(points)
+                    writer.write(_row(session, keyframe, stamp, describer, found))
+                    new += 1
+            done += 1
+            if progress is not None:
+                progress(done, total)
     except BaseException:
         writer.close(ok=False)
         places.close(ok=False)

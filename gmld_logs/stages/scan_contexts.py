@@ -9,7 +9,9 @@ directories described before the table existed, stages run on their own).
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -114,33 +116,44 @@ def _keyframe_stamps(path: Path) -> dict[int, int]:
     return dict(zip(table["keyframe"].to_pylist(), table["stamp_ns"].to_pylist(), strict=True))
 
 
+def keyframe_clouds(path: Path) -> Iterator[tuple[int, int, Any]]:
+    """``(keyframe, stamp_ns, points cell)`` of every row of a keyframes table, streamed (decode
+    a cell with :func:`~gmld_logs.tables.points_of` only when it is needed)."""
+    for batch in pq.ParquetFile(path).iter_batches(
+        columns=["keyframe", "stamp_ns", "points"], batch_size=16
+    ):
+        yield from zip(
+            batch["keyframe"].to_pylist(),
+            batch["stamp_ns"].to_pylist(),
+            batch["points"],
+            strict=True,
+        )
+
+
 def ensure_scan_contexts(work: Path, session: str) -> int:
     """Bring ``session``'s table in step with its keyframes; returns how many were computed."""
+    return _ensure(work, session)[0]
+
+
+def _ensure(work: Path, session: str) -> tuple[int, dict[int, tuple[int, NDArray[np.float32]]]]:
+    """:func:`ensure_scan_contexts`, also returning the table as ``keyframe -> (stamp_ns,
+    descriptor)`` (read once when it is already in step)."""
     kf_path = keyframes_path(work, session)
-    stored = _stored(scan_context_path(work, session))
+    path = scan_context_path(work, session)
+    stored = _stored(path)
     wanted = _keyframe_stamps(kf_path)
-    if all(k in stored and stored[k][0] == t for k, t in wanted.items()) and len(stored) == len(
-        wanted
-    ):
-        return 0
+    if stored.keys() == wanted.keys() and all(stored[k][0] == t for k, t in wanted.items()):
+        return 0, stored
     writer = ScanContextWriter(work, session)
     try:
-        for batch in pq.ParquetFile(kf_path).iter_batches(
-            columns=["keyframe", "stamp_ns", "points"], batch_size=16
-        ):
-            for k, t, pts in zip(
-                batch["keyframe"].to_pylist(),
-                batch["stamp_ns"].to_pylist(),
-                batch["points"],
-                strict=True,
-            ):
-                if not writer.has(int(k), int(t)):
-                    writer.add(int(k), int(t), points_of(pts))
+        for k, t, pts in keyframe_clouds(kf_path):
+            if not writer.has(int(k), int(t)):
+                writer.add(int(k), int(t), points_of(pts))
     except BaseException:
         writer.close(ok=False)
         raise
     writer.close()
-    return writer.computed
+    return writer.computed, _stored(path)
 
 
 def read_scan_contexts(
@@ -148,8 +161,7 @@ def read_scan_contexts(
 ) -> NDArray[np.float32]:
     """Descriptors ``(N, rings, sectors)`` of ``keyframes`` (in that order), computing any that
     are missing or stale first."""
-    ensure_scan_contexts(work, session)
-    stored = _stored(scan_context_path(work, session))
+    stored = _ensure(work, session)[1]
     missing = [int(k) for k in keyframes if int(k) not in stored]
     if missing:
         raise StageError(
