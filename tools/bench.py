@@ -61,6 +61,7 @@ class Case:
     max_pairs: int = 40
     simulate: tuple[tuple[str, ...], ...] = ()  # gmld simulate argument lists
     links: tuple[tuple[str, str], ...] = ()  # (link, target) made after simulating
+    tools: tuple[tuple[str, ...], ...] = ()  # tools/ scripts (with arguments) that make the logs
     demo: bool = False  # run `gmld demo` (simulate + merge + eval in one command) instead
     model: str | None = None  # weights for `gmld merge --model` (ablations)
     needs: str | None = None  # what to run first when the logs are missing
@@ -140,6 +141,15 @@ CASES: dict[str, Case] = {
             f"{BALM}/ground_truth.csv",
             "pipelines/bench/balm-refined.yaml",
             max_pairs=60,
+        ),
+        Case(
+            "balm-drift",
+            "BALM's real clouds with simulated drifting odometry (the simulator's default drift, "
+            "seed 0; tools/make_balm_drift.py): BALM's own poses are its ground truth",
+            ("data/bench/balm-drift/session_a.mcap", "data/bench/balm-drift/session_b.mcap"),
+            f"{BALM}/ground_truth.csv",
+            max_pairs=60,
+            tools=(("tools/make_balm_drift.py", "-o", "data/bench/balm-drift"),),
         ),
         Case(
             "aliasing",
@@ -243,7 +253,8 @@ def gmld() -> str:
 
 def display(argv: Sequence[str]) -> str:
     """The command as a user types it (``gmld`` instead of the venv's path)."""
-    parts = ["gmld" if a == gmld() else a for a in argv]
+    parts = ["gmld" if a == gmld() else "python" if a == sys.executable else a for a in argv]
+    parts = [os.path.relpath(a, ROOT) if a.startswith(str(ROOT / "tools")) else a for a in parts]
     return shlex.join(parts)
 
 
@@ -254,7 +265,7 @@ def make_logs(case: Case, log: Path) -> list[dict[str, Any]]:
         raise SystemExit(f"bench.py: {case.name}: {case.model} is missing; first run {case.needs}")
     if case.demo or all(p.exists() for p in case.paths()):
         return []
-    if not case.simulate:
+    if not case.simulate and not case.tools:
         missing = next(p for p in case.paths() if not p.exists())
         first = f"; first run {case.needs}" if case.needs else " and cannot be simulated"
         raise SystemExit(f"bench.py: {case.name}: {missing} is missing{first}")
@@ -264,6 +275,11 @@ def make_logs(case: Case, log: Path) -> list[dict[str, Any]]:
         ran.append(record)
         if record["rc"] != 0:
             raise SystemExit(f"bench.py: {case.name}: simulate failed; see {log}")
+    for args in case.tools:
+        record = timed([sys.executable, str(ROOT / args[0]), *args[1:]], log)
+        ran.append(record)
+        if record["rc"] != 0:
+            raise SystemExit(f"bench.py: {case.name}: {args[0]} failed; see {log}")
     for link, target in case.links:
         path = ROOT / link
         path.parent.mkdir(parents=True, exist_ok=True)

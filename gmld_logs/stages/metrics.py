@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pyarrow as pa
 
+from gmld_logs.memory import release_freed_memory, resident_bytes
 from gmld_logs.tables import write_table
 
 
@@ -35,11 +36,14 @@ class Metrics:
 
     @contextmanager
     def timed(self, stage: str) -> Iterator[None]:
-        """Record ``seconds`` and the process's ``peak_rss`` after ``stage`` ran."""
+        """Record ``seconds``, the process's ``peak_rss`` after ``stage`` ran and its resident
+        memory once the stage's freed memory is handed back (``rss_after``)."""
         t0 = time.perf_counter()
         yield
         self.add(stage, "seconds", time.perf_counter() - t0, "s")
         self.add(stage, "peak_rss", peak_rss_bytes(), "bytes")
+        release_freed_memory()
+        self.add(stage, "rss_after", resident_bytes(), "bytes")
 
     def seconds(self, stage: str) -> float:
         """Seconds recorded for ``stage`` (0 when none)."""

@@ -73,6 +73,9 @@ class GicpCloud:
                 cloud, tree, num_neighbors=num_neighbors, num_threads=num_threads
             )
             covs = np.asarray(cloud.covs(), dtype=np.float64)[:, :3, :3].copy()
+            # A tree of the points alone: the first one keeps ``cloud`` and its 4 x 4
+            # covariances (128 bytes a point, copied above) alive.
+            tree = small_gicp.KdTree(pts, num_threads=num_threads)
         else:
             covs = np.zeros((0, 3, 3))
         return cls(pts, covs, tree)
@@ -299,7 +302,6 @@ class ScanMatchingFactor:
         self.max_distance = max_distance
         self.scale = scale
         self.num_threads = num_threads
-        self._corr: Correspondences | None = None
         self._corr_at: bytes = b""
         self._quadratic: GicpQuadratic | None = None
         self.linearizations = 0
@@ -307,18 +309,19 @@ class ScanMatchingFactor:
     @property
     def inliers(self) -> int:
         """Correspondences found at the last search (0 before any)."""
-        return 0 if self._corr is None else len(self._corr.source)
+        return 0 if self._quadratic is None else self._quadratic.num_inliers
 
     def refresh(self, delta: F64) -> GicpQuadratic:
         """Search correspondences at ``delta`` (kept when already searched at this very pose)
-        and expand the cost around it."""
+        and expand the cost around it. Only the expansion is kept (12 x 12 figures, where the
+        correspondences and their Mahalanobis matrices take about 90 bytes each)."""
         tag = delta.tobytes()
         if self._quadratic is None or tag != self._corr_at:
-            self._corr = find_correspondences(
+            corr = find_correspondences(
                 self.target, self.source, delta, self.max_distance, self.num_threads
             )
             self._corr_at = tag
-            self._quadratic = gicp_quadratic(self.target, self.source, delta, self._corr)
+            self._quadratic = gicp_quadratic(self.target, self.source, delta, corr)
         return self._quadratic
 
     def evaluate(self, pose_target: F64, pose_source: F64) -> tuple[F64, F64, F64]:

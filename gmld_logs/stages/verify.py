@@ -59,6 +59,7 @@ from gmld_logs.geometry.gicp import (
     information_from_hessian,
     preprocess,
 )
+from gmld_logs.memory import release_freed_memory
 from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
 from gmld_logs.stages.scan_contexts import SCAN_CONTEXT, keyframes_path, read_scan_contexts
 from gmld_logs.tables import (
@@ -734,9 +735,13 @@ class _Held:
         need.setdefault(sb, set()).update(kf_b.tolist())
         for session, keys in need.items():
             self.odometry(session)
+            dropped = False
             for store in (self._desc[session], self._clouds[session], self._places[session]):
                 for k in [k for k in store if k not in keys]:
                     del store[k]
+                    dropped = True
+            if dropped:
+                release_freed_memory()  # else the heap grows block after block
             missing = sorted(keys - set(self._clouds[session]))
             if missing:
                 got = load_session_inputs(self.work, session, self.method, missing, self.cfg)
@@ -815,6 +820,8 @@ def run_verify(
         summary.seconds_registration += time.perf_counter() - t0
         done_rows += sel.num_rows
         write_verification(table, out, key)
+        del held
+        release_freed_memory()
         summary.pairs_computed += 1
         summary.candidates += table.num_rows
         reasons.update(table["reason"].to_pylist())
