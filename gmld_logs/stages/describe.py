@@ -21,7 +21,14 @@ from numpy.typing import NDArray
 
 from gmld_logs.errors import SchemaError, StageError
 from gmld_logs.stages.scan_contexts import ScanContextWriter, keyframe_clouds
-from gmld_logs.tables import TableWriter, check_table, points_column, points_of, read_table
+from gmld_logs.tables import (
+    TableWriter,
+    check_table,
+    points_column,
+    points_of,
+    read_rows,
+    read_table,
+)
 
 Progress = Callable[[int, int], None]
 
@@ -140,7 +147,7 @@ def read_descriptions(
         if not wanted:
             return []
         try:
-            table = pq.read_table(path, filters=[("keyframe", "in", wanted)])
+            table = read_rows(path, "keyframe", wanted)
         except (OSError, pa.ArrowInvalid) as err:
             raise SchemaError(
                 f"{path}: cannot read descriptors ({err}); re-run `gmld describe`"

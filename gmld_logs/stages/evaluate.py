@@ -83,7 +83,7 @@ from gmld_logs.eval.trajectory import (
 from gmld_logs.geometry import se3
 from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
 from gmld_logs.stages.metrics import Metrics
-from gmld_logs.tables import matrices_from_column, points_of, read_table
+from gmld_logs.tables import matrices_from_column, points_of, read_rows, read_table
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -327,9 +327,9 @@ def keyframe_truth(
     )
 
 
-def _read_columns(path: Path, columns: list[str], filters: Any = None) -> pa.Table:
+def _read_columns(path: Path, columns: list[str]) -> pa.Table:
     try:
-        return pq.read_table(path, columns=columns, filters=filters)
+        return pq.read_table(path, columns=columns)
     except (OSError, pa.ArrowInvalid, KeyError) as err:
         raise SchemaError(f"{path}: cannot read Parquet ({err}); re-run `gmld merge`") from err
 
@@ -347,10 +347,15 @@ def read_odometry(work: Path, session: str) -> tuple[I64, I64, F64]:
 def read_clouds(work: Path, session: str, keyframes: Sequence[int] | None = None) -> dict[int, F32]:
     """Sensor-frame points of some (``None``: all) keyframes of a session."""
     path = work / "keyframes" / f"{session}.parquet"
-    filters = None if keyframes is None else [("keyframe", "in", [int(k) for k in keyframes])]
-    if keyframes is not None and not len(keyframes):
+    if keyframes is None:
+        table = _read_columns(path, ["keyframe", "points"])
+    elif not len(keyframes):
         return {}
-    table = _read_columns(path, ["keyframe", "points"], filters)
+    else:
+        try:
+            table = read_rows(path, "keyframe", keyframes, ["keyframe", "points"])
+        except (OSError, pa.ArrowInvalid, KeyError) as err:
+            raise SchemaError(f"{path}: cannot read Parquet ({err}); re-run `gmld merge`") from err
     out: dict[int, F32] = {}
     for k, pts in zip(table["keyframe"].to_pylist(), table["points"], strict=True):
         out[int(k)] = points_of(pts)

@@ -67,6 +67,7 @@ from gmld_logs.tables import (
     check_table,
     matrices_from_column,
     points_of,
+    read_rows,
     read_table,
     schema_version,
     table_schema,
@@ -603,9 +604,12 @@ def load_session_inputs(
     clouds: dict[int, CandidateCloud] = {}
     if needed:
         path = keyframes_path(work, session)
-        table = pq.read_table(
-            path, columns=["keyframe", "points"], filters=[("keyframe", "in", needed)]
-        )
+        try:
+            table = read_rows(path, "keyframe", needed, ["keyframe", "points"])
+        except (OSError, pa.ArrowInvalid) as err:
+            raise StageError(
+                f"{path}: cannot read keyframes ({err}); re-run `gmld ingest`"
+            ) from err
         for k, pts in zip(table["keyframe"].to_pylist(), table["points"], strict=True):
             clouds[int(k)] = prepare_cloud(points_of(pts), cfg)
     places: dict[int, NDArray[np.float32]] = {}
