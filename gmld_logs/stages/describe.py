@@ -20,7 +20,11 @@ import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
 from gmld_logs.errors import SchemaError, StageError
-from gmld_logs.stages.scan_contexts import ScanContextWriter, keyframe_clouds
+from gmld_logs.stages.scan_contexts import (
+    ScanContextWriter,
+    keyframe_clouds,
+    scan_contexts_in_step,
+)
 from gmld_logs.tables import (
     TableWriter,
     check_table,
@@ -57,6 +61,24 @@ class Describer(Protocol):
 def descriptors_path(work: Path, session: str, method: str) -> Path:
     """Where the descriptors of ``session`` by ``method`` live."""
     return work / "descriptors" / f"{session}-{method}.parquet"
+
+
+def _in_step(path: Path, keyframes: Path, model_id: str) -> bool:
+    """Whether a descriptors table holds exactly the keyframes of ``keyframes``, with their
+    stamps, all described by ``model_id`` (reads three columns only)."""
+    if not path.is_file():
+        return False
+    try:
+        check_table("descriptors", pq.read_schema(path).empty_table())
+        done = pq.read_table(path, columns=["keyframe", "stamp_ns", "model_id"])
+        want = pq.read_table(keyframes, columns=["keyframe", "stamp_ns"])
+    except (OSError, pa.ArrowInvalid, SchemaError):
+        return False
+    if set(done["model_id"].to_pylist()) != {model_id} and done.num_rows:
+        return False
+    pairs = zip(done["keyframe"].to_pylist(), done["stamp_ns"].to_pylist(), strict=True)
+    wanted = zip(want["keyframe"].to_pylist(), want["stamp_ns"].to_pylist(), strict=True)
+    return done.num_rows == want.num_rows and dict(pairs) == dict(wanted)
 
 
 def _previous(path: Path, model_id: str) -> dict[int, pa.Table]:
@@ -102,8 +124,12 @@ def describe_session(
     if not kf_path.exists():
         raise StageError(f"{kf_path}: no such keyframes table; run `gmld ingest` first")
     out = descriptors_path(work, session, describer.method)
-    previous = _previous(out, describer.model_id)
     total = pq.ParquetFile(kf_path).metadata.num_rows
+    if _in_step(out, kf_path, describer.model_id) and scan_contexts_in_step(work, session):
+        if progress is not None:
+            progress(total, total)
+        return 0, total  # nothing to describe: the tables are left as they are
+    previous = _previous(out, describer.model_id)
     writer = TableWriter("descriptors", out)
     places = ScanContextWriter(work, session)
     done = new = 0

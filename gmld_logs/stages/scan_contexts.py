@@ -20,7 +20,7 @@ from numpy.typing import NDArray
 
 from gmld_logs.baselines.scan_context import ScanContext
 from gmld_logs.errors import SchemaError, StageError
-from gmld_logs.tables import TableWriter, points_of, read_table
+from gmld_logs.tables import TableWriter, check_table, points_of, read_table
 
 #: The descriptor every stage uses: 20 rings x 60 sectors out to 80 m (the table's fixed size).
 SCAN_CONTEXT = ScanContext()
@@ -128,6 +128,20 @@ def keyframe_clouds(path: Path) -> Iterator[tuple[int, int, Any]]:
             batch["points"],
             strict=True,
         )
+
+
+def scan_contexts_in_step(work: Path, session: str) -> bool:
+    """Whether ``session``'s table holds exactly its keyframes, with their stamps (reads the
+    keyframe and stamp columns only)."""
+    path = scan_context_path(work, session)
+    if not path.is_file():
+        return False
+    try:
+        check_table("scan_context", pq.read_schema(path).empty_table())
+        stored = _keyframe_stamps(path)
+    except (OSError, pa.ArrowInvalid, SchemaError):
+        return False  # an older or damaged table: recomputed
+    return stored == _keyframe_stamps(keyframes_path(work, session))
 
 
 def ensure_scan_contexts(work: Path, session: str) -> int:

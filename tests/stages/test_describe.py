@@ -72,6 +72,21 @@ def test_rows_round_trip_and_reuse(work: Path) -> None:
     assert describe_session(work, "session_0", other) == (3, 0)  # another model: recomputed
 
 
+def test_a_session_in_step_is_not_rewritten(work: Path) -> None:
+    d = CountingDescriber("m3")
+    describe_session(work, "session_0", d)
+    path = descriptors_path(work, "session_0", "counting")
+    before = path.stat().st_mtime_ns, path.stat().st_ino
+    seen: list[tuple[int, int]] = []
+    assert describe_session(work, "session_0", d, progress=lambda a, b: seen.append((a, b))) == (
+        0,
+        3,
+    )
+    assert (path.stat().st_mtime_ns, path.stat().st_ino) == before  # left as it was
+    assert seen[-1] == (3, 3)
+    assert d.calls == 3
+
+
 def test_fpfh_describer_on_grid_keypoints(work: Path) -> None:
     assert describe_session(work, "session_0", FpfhDescriber()) == (3, 0)
     rows = read_descriptions(descriptors_path(work, "session_0", "fpfh"))
