@@ -11,4 +11,4 @@ ingest:
   pose_graph: null          # g2o file with the session's pose graph (one log only)
   sigma_translation: 0.05   # default odometry edge sigma (m) when poses carry no covariance
   sigma_rotation_deg: 0.5   # default odometry edge sigma (deg)
-  batch_keyframes: 32       # keyframes per Parquet row group
+  batch_keyframes: 1        # keyframes per Parquet row group (later stages read single keyframes)

@@ -13,7 +13,7 @@ merge:
     pose_graph: null  # g2o file with the session's pose graph.
     sigma_translation: 0.05  # Default odometry edge sigma (m) when poses carry no covariance.
     sigma_rotation_deg: 0.5  # Default odometry edge sigma (deg) when poses carry no covariance.
-    batch_keyframes: 32  # Keyframes per Parquet row group.
+    batch_keyframes: 1  # Keyframes per Parquet row group (1: later stages read keyframes at random).
   describe:
     method: gmld  # Learned model or FPFH.
     model: null  # Weights file (default: the shipped weights).

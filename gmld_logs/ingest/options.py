@@ -45,7 +45,11 @@ class IngestOptions(BaseModel):
     sigma_rotation_deg: float = Field(
         0.5, gt=0, description="Default odometry edge sigma (deg) when poses carry no covariance."
     )
-    batch_keyframes: int = Field(32, gt=0, description="Keyframes per Parquet row group.")
+    batch_keyframes: int = Field(
+        1,
+        gt=0,
+        description="Keyframes per Parquet row group (1: later stages read keyframes at random).",
+    )
 
     @property
     def selects_keyframes(self) -> bool:
