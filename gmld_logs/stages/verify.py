@@ -190,23 +190,40 @@ class VerifyConfig(BaseModel):
         )
 
 
-@dataclass(frozen=True)
 class CandidateCloud:
-    """A keyframe cloud preprocessed for the fine GICP and, optionally, the coarse one."""
+    """A keyframe cloud for verify: the coarse GICP cloud (made at once, when configured) and
+    the fine one, made from the points on first use. Most candidates of a weak descriptor
+    fail the coarse check, so many keyframes never need a fine cloud; until then the cloud
+    holds its raw points (12 bytes a point against about 200 for a fine GICP cloud).
+    """
 
-    fine: GicpCloud
-    coarse: GicpCloud | None = None
+    def __init__(self, points: NDArray[np.floating], cfg: VerifyConfig) -> None:
+        self._points: NDArray[np.floating] | None = points
+        self._fine: GicpCloud | None = None
+        self._voxel, self._neighbors, self._threads = (
+            cfg.voxel,
+            cfg.covariance_neighbors,
+            cfg.num_threads,
+        )
+        self.coarse = (
+            preprocess(points, cfg.coarse_voxel, cfg.covariance_neighbors, cfg.num_threads)
+            if cfg.coarse_voxel is not None
+            else None
+        )
+
+    @property
+    def fine(self) -> GicpCloud:
+        """The fine GICP cloud (``cfg.voxel``), made on first use."""
+        if self._fine is None:
+            assert self._points is not None
+            self._fine = preprocess(self._points, self._voxel, self._neighbors, self._threads)
+            self._points = None
+        return self._fine
 
 
 def prepare_cloud(points: NDArray[np.floating], cfg: VerifyConfig) -> CandidateCloud:
-    """Both GICP clouds of one keyframe as ``cfg`` asks for them."""
-    fine = preprocess(points, cfg.voxel, cfg.covariance_neighbors, cfg.num_threads)
-    coarse = (
-        preprocess(points, cfg.coarse_voxel, cfg.covariance_neighbors, cfg.num_threads)
-        if cfg.coarse_voxel is not None
-        else None
-    )
-    return CandidateCloud(fine, coarse)
+    """A keyframe's GICP clouds as ``cfg`` asks for them (the fine one made on first use)."""
+    return CandidateCloud(points, cfg)
 
 
 @dataclass
