@@ -23,6 +23,7 @@ from gmld_logs.errors import SchemaError, StageError
 from gmld_logs.stages.scan_contexts import (
     ScanContextWriter,
     keyframe_clouds,
+    keyframe_stamps,
     scan_contexts_in_step,
 )
 from gmld_logs.tables import (
@@ -70,15 +71,13 @@ def _in_step(path: Path, keyframes: Path, model_id: str) -> bool:
         return False
     try:
         check_table("descriptors", pq.read_schema(path).empty_table())
-        done = pq.read_table(path, columns=["keyframe", "stamp_ns", "model_id"])
-        want = pq.read_table(keyframes, columns=["keyframe", "stamp_ns"])
+        models = pq.read_table(path, columns=["model_id"])["model_id"]
+        done = keyframe_stamps(path)
     except (OSError, pa.ArrowInvalid, SchemaError):
         return False
-    if set(done["model_id"].to_pylist()) != {model_id} and done.num_rows:
-        return False
-    pairs = zip(done["keyframe"].to_pylist(), done["stamp_ns"].to_pylist(), strict=True)
-    wanted = zip(want["keyframe"].to_pylist(), want["stamp_ns"].to_pylist(), strict=True)
-    return done.num_rows == want.num_rows and dict(pairs) == dict(wanted)
+    if len(done) != len(models) or set(models.to_pylist()) - {model_id}:
+        return False  # a keyframe twice, or rows of another model
+    return done == keyframe_stamps(keyframes)
 
 
 def _previous(path: Path, model_id: str) -> dict[int, pa.Table]:

@@ -111,7 +111,9 @@ class ScanContextWriter:
         self._writer.close(ok)
 
 
-def _keyframe_stamps(path: Path) -> dict[int, int]:
+def keyframe_stamps(path: Path) -> dict[int, int]:
+    """``keyframe -> stamp_ns`` of a table with those two columns (keyframes, descriptors,
+    Scan Contexts); only they are read."""
     table = pq.read_table(path, columns=["keyframe", "stamp_ns"])
     return dict(zip(table["keyframe"].to_pylist(), table["stamp_ns"].to_pylist(), strict=True))
 
@@ -138,10 +140,10 @@ def scan_contexts_in_step(work: Path, session: str) -> bool:
         return False
     try:
         check_table("scan_context", pq.read_schema(path).empty_table())
-        stored = _keyframe_stamps(path)
+        stored = keyframe_stamps(path)
     except (OSError, pa.ArrowInvalid, SchemaError):
         return False  # an older or damaged table: recomputed
-    return stored == _keyframe_stamps(keyframes_path(work, session))
+    return stored == keyframe_stamps(keyframes_path(work, session))
 
 
 def ensure_scan_contexts(work: Path, session: str) -> int:
@@ -155,7 +157,7 @@ def _ensure(work: Path, session: str) -> tuple[int, dict[int, tuple[int, NDArray
     kf_path = keyframes_path(work, session)
     path = scan_context_path(work, session)
     stored = _stored(path)
-    wanted = _keyframe_stamps(kf_path)
+    wanted = keyframe_stamps(kf_path)
     if stored.keys() == wanted.keys() and all(stored[k][0] == t for k, t in wanted.items()):
         return 0, stored
     writer = ScanContextWriter(work, session)
