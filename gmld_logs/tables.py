@@ -178,39 +178,3 @@ def read_table(name: str, path: Path) -> pa.Table:
         return check_table(name, table)
     except SchemaError as err:
         raise SchemaError(f"{path}: {err}") from err
-
-
-def read_rows(path: Path, key: str, wanted: Any, columns: list[str] | None = None) -> pa.Table:
-    """The rows of a Parquet file whose integer column ``key`` is in ``wanted``.
-
-    Reads only the row groups whose ``key`` statistics can hold a wanted value, then takes the
-    rows. ``pq.read_table(filters=...)`` gives the same rows but goes through the dataset
-    scanner, about 5 x slower on the list columns of keyframe clouds (55 against 12 ms a
-    keyframe, measured). ``columns`` must include ``key`` when given. Raises what pyarrow raises
-    (``OSError``, ``ArrowInvalid``) for an unreadable file; callers name the stage to re-run.
-    """
-    values = np.unique(np.asarray(list(wanted), dtype=np.int64))
-    parquet = pq.ParquetFile(path)
-    if columns is not None and key not in columns:
-        raise ValueError(f"columns {columns} must include the key {key!r}")
-    meta = parquet.metadata
-    leaf = next((i for i in range(meta.num_columns) if meta.schema.column(i).path == key), None)
-    if leaf is None:
-        raise pa.ArrowInvalid(f"no column {key!r}")
-    groups = []
-    for g in range(meta.num_row_groups):
-        stats = meta.row_group(g).column(leaf).statistics
-        if stats is None or not stats.has_min_max:
-            groups.append(g)
-            continue
-        first = int(np.searchsorted(values, int(stats.min)))
-        if first < len(values) and values[first] <= int(stats.max):
-            groups.append(g)
-    schema = parquet.schema_arrow
-    if columns is not None:
-        schema = pa.schema([schema.field(c) for c in columns])
-    if not groups or not len(values):
-        return schema.empty_table()
-    table = parquet.read_row_groups(groups, columns=columns)
-    keys = np.asarray(table[key].to_numpy(), np.int64)
-    return table.take(np.flatnonzero(np.isin(keys, values)))

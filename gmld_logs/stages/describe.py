@@ -31,7 +31,6 @@ from gmld_logs.tables import (
     check_table,
     points_column,
     points_of,
-    read_rows,
     read_table,
 )
 
@@ -172,7 +171,7 @@ def read_descriptions(
         if not wanted:
             return []
         try:
-            table = read_rows(path, "keyframe", wanted)
+            table = pq.read_table(path, filters=[("keyframe", "in", wanted)])
         except (OSError, pa.ArrowInvalid) as err:
             raise SchemaError(
                 f"{path}: cannot read descriptors ({err}); re-run `gmld describe`"

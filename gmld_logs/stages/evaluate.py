@@ -83,7 +83,7 @@ from gmld_logs.eval.trajectory import (
 from gmld_logs.geometry import se3
 from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
 from gmld_logs.stages.metrics import Metrics
-from gmld_logs.tables import matrices_from_column, points_of, read_rows, read_table
+from gmld_logs.tables import matrices_from_column, points_of, read_table
 
 F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
@@ -353,7 +353,11 @@ def read_clouds(work: Path, session: str, keyframes: Sequence[int] | None = None
         return {}
     else:
         try:
-            table = read_rows(path, "keyframe", keyframes, ["keyframe", "points"])
+            table = pq.read_table(
+                path,
+                columns=["keyframe", "points"],
+                filters=[("keyframe", "in", [int(k) for k in keyframes])],
+            )
         except (OSError, pa.ArrowInvalid, KeyError) as err:
             raise SchemaError(f"{path}: cannot read Parquet ({err}); re-run `gmld merge`") from err
     out: dict[int, F32] = {}

@@ -67,7 +67,6 @@ from gmld_logs.tables import (
     check_table,
     matrices_from_column,
     points_of,
-    read_rows,
     read_table,
     schema_version,
     table_schema,
@@ -622,7 +621,9 @@ def load_session_inputs(
     if needed:
         path = keyframes_path(work, session)
         try:
-            table = read_rows(path, "keyframe", needed, ["keyframe", "points"])
+            table = pq.read_table(
+                path, columns=["keyframe", "points"], filters=[("keyframe", "in", needed)]
+            )
         except (OSError, pa.ArrowInvalid) as err:
             raise StageError(
                 f"{path}: cannot read keyframes ({err}); re-run `gmld ingest`"
