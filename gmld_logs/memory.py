@@ -12,9 +12,18 @@ import ctypes
 import ctypes.util
 import gc
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
+
+# mallopt parameters and glibc's defaults (the defaults are what ``kept_heap`` restores)
+_M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
+_GLIBC_DEFAULTS = {
+    _M_TRIM_THRESHOLD: 128 << 10,
+    _M_TOP_PAD: 128 << 10,
+    _M_MMAP_THRESHOLD: 128 << 10,
+}
 
 
 @cache
@@ -30,6 +39,41 @@ def _malloc_trim() -> Callable[[int], int] | None:
     trim.argtypes = [ctypes.c_size_t]
     trim.restype = ctypes.c_int
     return trim
+
+
+@cache
+def _mallopt() -> Callable[[int, int], int] | None:
+    name = ctypes.util.find_library("c")
+    if name is None:
+        return None
+    try:
+        fn = ctypes.CDLL(name).mallopt
+    except (OSError, AttributeError):
+        return None
+    fn.argtypes = [ctypes.c_int, ctypes.c_int]
+    fn.restype = ctypes.c_int
+    return fn
+
+
+@contextmanager
+def kept_heap(trim_threshold: int = 1 << 30, mmap_threshold: int = 32 << 20) -> Iterator[None]:
+    """Inside: blocks up to ``mmap_threshold`` come from the heap and freed heap pages are kept
+    (up to ``trim_threshold``), so a loop that allocates and frees the same large tensors each
+    step reuses pages instead of faulting fresh ones in. On exit glibc's default thresholds come
+    back and the heap is trimmed. A no-op without glibc's ``mallopt``."""
+    mallopt = _mallopt()
+    if mallopt is None:
+        yield
+        return
+    mallopt(_M_MMAP_THRESHOLD, mmap_threshold)
+    mallopt(_M_TRIM_THRESHOLD, trim_threshold)
+    mallopt(_M_TOP_PAD, 64 << 20)
+    try:
+        yield
+    finally:
+        for param, value in _GLIBC_DEFAULTS.items():
+            mallopt(param, value)
+        release_freed_memory()
 
 
 def release_freed_memory() -> bool:

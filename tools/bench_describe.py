@@ -1,16 +1,19 @@
 """Speed and peak memory of `describe` on 0.3 m-voxelised HDL-64E keyframes (simulated).
 
 Usage: .venv/bin/python tools/bench_describe.py [--model PATH] [--threads 2] [--device cpu]
-    [--keyframes 8] [--repeat 1] [--embedding lookup|exact] [--profile 0]
+    [--keyframes 8] [--repeat 1] [--embedding lookup|exact] [--profile 0] [--default-heap]
 Prints per-keyframe time (median of the runs after one warm-up; ``--repeat`` passes over the
 keyframes), points, keypoints and the process's peak resident memory. ``--embedding exact`` runs
 the transformer's exact geometric embedding instead of its lookup tables (for comparisons);
-``--profile N`` then prints the N most expensive torch operators of one more keyframe.
+``--profile N`` then prints the N most expensive torch operators of one more keyframe. The
+keyframes run inside :func:`gmld_logs.memory.kept_heap`, as in the describe stage;
+``--default-heap`` leaves glibc's defaults (page faults: see the printed minor faults).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import resource
 import tempfile
 import time
@@ -21,6 +24,7 @@ import polars as pl
 import torch
 
 from gmld_logs.ingest.session import ingest_log
+from gmld_logs.memory import kept_heap
 from gmld_logs.model.describer import GmldDescriber
 from gmld_logs.sim.simulate import SimulateOptions, simulate
 
@@ -34,6 +38,7 @@ def main() -> None:
     parser.add_argument("--repeat", type=int, default=1, help="Passes over the keyframes.")
     parser.add_argument("--embedding", choices=["lookup", "exact"], default="lookup")
     parser.add_argument("--profile", type=int, default=0, help="Top operators to print.")
+    parser.add_argument("--default-heap", action="store_true", help="No kept_heap().")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
@@ -53,27 +58,30 @@ def main() -> None:
     clouds = [np.asarray(p, np.float32) for p in kf["points"].to_list()]
     describer = GmldDescriber(args.model, args.device)
     describer.model.transformer.embedding.lookup_table = args.embedding == "lookup"
-    describer.describe(clouds[0])  # warm-up
-    times, keypoints, voxelised = [], [], []
-    for _ in range(args.repeat):
-        for cloud in clouds[1:]:
-            t0 = time.perf_counter()
-            found = describer.describe(cloud)
-            if args.device == "cuda":
-                torch.cuda.synchronize()
-            times.append(time.perf_counter() - t0)
-            keypoints.append(len(found.keypoints))
-            voxelised.append(len(describer.model.prepare(cloud).points[0]))
+    times, keypoints, faults = [], [], []
+    with contextlib.nullcontext() if args.default_heap else kept_heap():
+        describer.describe(clouds[0])  # warm-up
+        for _ in range(args.repeat):
+            for cloud in clouds[1:]:
+                faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+                t0 = time.perf_counter()
+                found = describer.describe(cloud)
+                if args.device == "cuda":
+                    torch.cuda.synchronize()
+                times.append(time.perf_counter() - t0)
+                faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0)
+                keypoints.append(len(found.keypoints))
+    voxelised = [len(describer.model.prepare(cloud).points[0]) for cloud in clouds[1:]]
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
         "| device | threads | raw points | 0.3 m voxels | keypoints | time per keyframe (s) "
-        "| peak RSS (MB) |"
+        "| minor faults per keyframe | peak RSS (MB) |"
     )
-    print("|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|")
     print(
         f"| {args.device} | {args.threads} | {np.mean([len(c) for c in clouds]):.0f} | "
         f"{np.mean(voxelised):.0f} | {np.mean(keypoints):.0f} | {np.median(times):.2f} | "
-        f"{peak_mb:.0f} |"
+        f"{np.median(faults):.0f} | {peak_mb:.0f} |"
     )
     if args.profile:
         with torch.profiler.profile() as prof:

@@ -68,7 +68,8 @@ def _mlp(sizes: list[int], last_act: bool) -> nn.Sequential:
     for i, (a, b) in enumerate(itertools.pairwise(sizes)):
         layers.append(nn.Linear(a, b))
         if i < len(sizes) - 2 or last_act:
-            layers += [nn.LayerNorm(b), nn.LeakyReLU(0.1)]
+            # in place: LayerNorm's backward needs its input, not its output
+            layers += [nn.LayerNorm(b), nn.LeakyReLU(0.1, inplace=True)]
     return nn.Sequential(*layers)
 
 
@@ -154,7 +155,6 @@ class KeypointDownsampling(nn.Module):
         dp, df = out.dense_points, out.dense_feats
         idx = self.neighbours(sp, dp, generator)  # (Ns, k)
         nb_pts = dp[idx]  # (Ns, k, 3)
-        nb_feats = df[idx]  # (Ns, k, Cd)
         rel = nb_pts - sp[:, None, :]
         dist = rel.norm(dim=-1, keepdim=True)
         first = self.weight_mlp[0]
@@ -163,13 +163,19 @@ class KeypointDownsampling(nn.Module):
         if idx.numel() > dp.shape[0]:  # cheaper to project every dense point, then gather
             h0 = functional.linear(df, w_f)[idx]
         else:
-            h0 = functional.linear(nb_feats, w_f)
+            h0 = functional.linear(df[idx], w_f)
         h0 = h0 + functional.linear(torch.cat([rel, dist], dim=-1), w_g, first.bias)
         h = self.weight_mlp[1:](h0)  # (Ns, k, H): weight_mlp on [f~_j, rel, dist]
-        pooled = h.max(dim=1, keepdim=True).values.expand_as(h)
-        logits = self.logit_mlp(torch.cat([h, pooled], dim=-1)).squeeze(-1)  # (Ns, k)
-        weights = torch.softmax(logits, dim=1)
+        # logit_mlp on [h_j, max_j h_j]: its first layer split, so the pooled half is projected
+        # once per sparse point instead of concatenated to every neighbour
+        lin = self.logit_mlp[0]
+        assert isinstance(lin, nn.Linear)
+        hid = h.shape[-1]
+        pooled = functional.linear(h.max(dim=1, keepdim=True).values, lin.weight[:, hid:], lin.bias)
+        logits = self.logit_mlp[1:](functional.linear(h, lin.weight[:, :hid]).add_(pooled))
+        weights = torch.softmax(logits.squeeze(-1), dim=1)  # (Ns, k)
         points = (weights[..., None] * nb_pts).sum(dim=1)
-        agg = (weights[..., None] * nb_feats).sum(dim=1)
+        # sum_j w_j f~_j without gathering the (Ns, k, Cd) neighbour features
+        agg = functional.embedding_bag(idx, df, per_sample_weights=weights, mode="sum")
         feats = self.feat_mlp(torch.cat([sf, agg], dim=-1))
         return Keypoints(points=points, feats=feats, weights=weights)

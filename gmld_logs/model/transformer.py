@@ -503,12 +503,7 @@ class GeometricEmbedding(nn.Module):
         tri = functional.embedding_bag(
             a_index, tables.angle, per_sample_weights=a_weight, mode="sum"
         ).view(c, ka, n, self.dim)
-        if ka == 1:
-            out.copy_(tri[:, 0])
-        else:
-            torch.maximum(tri[:, 0], tri[:, 1], out=out)
-        for x in range(2, ka):
-            torch.maximum(out, tri[:, x], out=out)
+        torch.amax(tri, dim=1, out=out)
         return out.add_(pair.view(c, n, self.dim))
 
     def table_error_bound(self) -> float:

@@ -20,6 +20,7 @@ import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
 from gmld_logs.errors import SchemaError, StageError
+from gmld_logs.memory import kept_heap
 from gmld_logs.stages.scan_contexts import (
     ScanContextWriter,
     keyframe_clouds,
@@ -131,29 +132,30 @@ def describe_session(
     writer = TableWriter("descriptors", out)
     places = ScanContextWriter(work, session)
     done = new = 0
-    try:
-        for keyframe, stamp, pts in keyframe_clouds(kf_path):
-            kept = previous.get(keyframe)
-            if kept is None or kept["stamp_ns"][0].as_py() != stamp:
-                kept = None
-            placed = places.has(keyframe, stamp)
-            if kept is not None:
-                writer.write(kept)
-            if kept is None or not placed:  # decode the cloud only when it is needed
-                points = points_of(pts)
-                if not placed:
-                    places.add(keyframe, stamp, points)
-                if kept is None:
-                    found = describer.describe(points)
-                    writer.write(_row(session, keyframe, stamp, describer, found))
-                    new += 1
-            done += 1
-            if progress is not None:
-                progress(done, total)
-    except BaseException:
-        writer.close(ok=False)
-        places.close(ok=False)
-        raise
+    with kept_heap():  # each keyframe frees and reallocates the same large tensors
+        try:
+            for keyframe, stamp, pts in keyframe_clouds(kf_path):
+                kept = previous.get(keyframe)
+                if kept is None or kept["stamp_ns"][0].as_py() != stamp:
+                    kept = None
+                placed = places.has(keyframe, stamp)
+                if kept is not None:
+                    writer.write(kept)
+                if kept is None or not placed:  # decode the cloud only when it is needed
+                    points = points_of(pts)
+                    if not placed:
+                        places.add(keyframe, stamp, points)
+                    if kept is None:
+                        found = describer.describe(points)
+                        writer.write(_row(session, keyframe, stamp, describer, found))
+                        new += 1
+                done += 1
+                if progress is not None:
+                    progress(done, total)
+        except BaseException:
+            writer.close(ok=False)
+            places.close(ok=False)
+            raise
     writer.close()
     places.close()
     return new, done - new
