@@ -6,7 +6,8 @@ Pairs: all keyframe pairs within 5 m in the ground truth (inter-session, plus in
 revisits at least 30 keyframes apart). Prints recall (RE < 5 deg and TE < 2 m), mean TE and RE
 of the recalled pairs, per data set and method, as a Markdown table. Two estimators per method:
 `svd` is the paper's (SVD on all s best correspondences), `svd+clique` first keeps the maximum
-clique of length-consistent correspondences (the verify stage's coarse pose, still no GICP).
+clique of length-consistent correspondences (the verify stage's coarse pose, still no GICP). The
+inlier ratio is the share of the s best correspondences within 0.6 m under the true pose.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from gmld_logs.model.pairs import (
     mine_pairs,
     transforms_of,
 )
-from gmld_logs.model.registration import register_from_descriptors
+from gmld_logs.model.registration import correspondence_inlier_ratio, register_from_descriptors
 from gmld_logs.model.train import TRUTH, registration_errors
 from gmld_logs.stages.describe import Describer
 from gmld_logs.stages.fpfh import FpfhDescriber
@@ -60,11 +61,14 @@ def data_sets(sim: list[Path], balm: Path | None) -> list[tuple[str, pl.DataFram
     return out
 
 
-def _summary(re: list[float], te: list[float], seconds: float) -> dict[str, float]:
+def _summary(
+    re: list[float], te: list[float], seconds: float, inliers: list[float]
+) -> dict[str, float]:
     re_a, te_a = np.asarray(re), np.asarray(te)
     ok = (re_a < 5.0) & (te_a < 2.0)
     return {
         "pairs": len(re),
+        "inlier_ratio": float(np.nanmean(inliers)) if inliers else float("nan"),
         "recall": float(ok.mean()) if len(ok) else float("nan"),
         "te": float(te_a[ok].mean()) if ok.any() else float("nan"),
         "re": float(re_a[ok].mean()) if ok.any() else float("nan"),
@@ -83,7 +87,7 @@ def evaluate(
         pairs = pairs.sample(max_pairs, seed=seed)
     clouds = clouds_of(keyframes["points"])
     cache: dict[int, object] = {}
-    re, te, re_c, te_c = [], [], [], []
+    re, te, re_c, te_c, inliers = [], [], [], [], []
     cfg = VerifyConfig(s=s)
     t0 = time.perf_counter()
     for i, j, T_flat in pairs.select("i", "j", "T_j_i").iter_rows():
@@ -100,16 +104,24 @@ def evaluate(
         )  # type: ignore[attr-defined]
         T_gt = np.asarray(T_flat).reshape(4, 4)
         r, t = registration_errors(T_est.double().numpy(), T_gt)
+        src, dst = best_correspondences(b, a, s)  # keypoints of a (src) -> b (dst)
+        inliers.append(
+            correspondence_inlier_ratio(
+                torch.from_numpy(src), torch.from_numpy(dst), torch.from_numpy(T_gt)
+            )
+        )
         re.append(r)
         te.append(t)
         # clique-filtered SVD: verify's coarse pose T_a_b maps b into a, i.e. T_i_j; want T_j_i
-        src, dst = best_correspondences(b, a, s)  # keypoints of a (src) -> b (dst)
         T_ji, _ = coarse_pose(src, dst, cfg)
         r, t = (np.inf, np.inf) if T_ji is None else registration_errors(T_ji, T_gt)
         re_c.append(r)
         te_c.append(t)
     seconds = time.perf_counter() - t0
-    return {"svd": _summary(re, te, seconds), "svd+clique": _summary(re_c, te_c, seconds)}
+    return {
+        "svd": _summary(re, te, seconds, inliers),
+        "svd+clique": _summary(re_c, te_c, seconds, []),
+    }
 
 
 def main() -> None:
@@ -126,8 +138,11 @@ def main() -> None:
     gmld = GmldDescriber(args.model)
     methods: dict[str, Describer] = {"gmld": gmld, "fpfh": FpfhDescriber(gmld)}
     balm = args.balm if args.balm.is_dir() else None
-    print("| data | method | estimator | pairs | recall | TE (m) | RE (deg) | time (s) |")
-    print("|---|---|---|---|---|---|---|---|")
+    print(
+        "| data | method | estimator | pairs | recall | TE (m) | RE (deg) "
+        "| inlier ratio of the s best (0.6 m) | time (s) |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, keyframes in data_sets(args.sim, balm):
         for method in args.methods.split(","):
             for estimator, r in evaluate(
@@ -136,7 +151,7 @@ def main() -> None:
                 print(
                     f"| {name} | {method} | {estimator} | {r['pairs']} | "
                     f"{r['recall'] * 100:.1f} % | {r['te']:.3f} | {r['re']:.3f} | "
-                    f"{r['seconds']:.0f} |",
+                    f"{r['inlier_ratio'] * 100:.1f} % | {r['seconds']:.0f} |",
                     flush=True,
                 )
 

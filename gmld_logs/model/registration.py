@@ -100,3 +100,21 @@ def register_from_descriptors(
     weights = None if temperature is None else torch.softmax(-dist / temperature, dim=0)
     T_b_a = weighted_kabsch(kp_a[idx_a], kp_b[idx_b], weights)
     return T_b_a, dist.mean()
+
+
+def correspondence_inlier_ratio(
+    src: torch.Tensor, dst: torch.Tensor, T_dst_src: torch.Tensor, radius: float = 0.6
+) -> float:
+    """Share of correspondences ``src_i -> dst_i`` that the true ``T_dst_src`` maps within
+    ``radius`` of each other (GeoTransformer's inlier ratio; 0.6 m, its KITTI radius).
+
+    Shape:
+        src, dst: ``(N, 3)``; T_dst_src: ``(4, 4)``; NaN when N is 0.
+    """
+    if src.shape != dst.shape or src.ndim != 2 or src.shape[1] != 3:
+        raise ValueError(f"src and dst must both be (N, 3), got {src.shape} and {dst.shape}")
+    if len(src) == 0:
+        return float("nan")
+    T = T_dst_src.to(src.dtype)
+    moved = src @ T[:3, :3].T + T[:3, 3]
+    return float(((moved - dst).norm(dim=1) < radius).to(torch.float64).mean())

@@ -35,7 +35,11 @@ from gmld_logs.model.pairs import (
     mine_pairs,
     transforms_of,
 )
-from gmld_logs.model.registration import register_from_descriptors
+from gmld_logs.model.registration import (
+    correspondence_inlier_ratio,
+    register_from_descriptors,
+    top_correspondences,
+)
 from gmld_logs.tables import atomic_path
 
 Progress = Callable[[int, int, dict[str, float]], None]
@@ -228,7 +232,7 @@ class Trainer:
         self.model.eval()
         n = min(limit, data.pairs.height)
         rows = data.pairs.sample(n, seed=self.cfg.seed) if data.pairs.height > n else data.pairs
-        re, te = [], []
+        re, te, inliers = [], [], []
         for i, j, T_flat in rows.iter_rows():
             out_i = self.model(self.model.prepare(data.clouds[i]).to(self.device))
             out_j = self.model(self.model.prepare(data.clouds[j]).to(self.device))
@@ -239,11 +243,20 @@ class Trainer:
                 out_j.descriptors,
                 s=self.cfg.num_correspondences,
             )
-            r, t = registration_errors(
-                T_est.double().cpu().numpy(), np.asarray(T_flat, np.float64).reshape(4, 4)
-            )
+            T_gt = np.asarray(T_flat, np.float64).reshape(4, 4)
+            r, t = registration_errors(T_est.double().cpu().numpy(), T_gt)
             re.append(r)
             te.append(t)
+            idx_i, idx_j, _ = top_correspondences(
+                out_i.descriptors, out_j.descriptors, self.cfg.num_correspondences
+            )
+            inliers.append(
+                correspondence_inlier_ratio(
+                    out_i.keypoints[idx_i].cpu(),
+                    out_j.keypoints[idx_j].cpu(),
+                    torch.from_numpy(T_gt),
+                )
+            )
         if not re:
             raise StageError("no validation pairs within 5 m: check the validation data")
         ok = (np.asarray(re) < 5.0) & (np.asarray(te) < 2.0)
@@ -252,6 +265,7 @@ class Trainer:
             "re_deg_mean": float(np.mean(np.asarray(re)[ok])) if ok.any() else float("nan"),
             "te_m_mean": float(np.mean(np.asarray(te)[ok])) if ok.any() else float("nan"),
             "pairs": float(n),
+            "inlier_ratio": float(np.mean(inliers)),
         }
         self._log("val", values)
         return values

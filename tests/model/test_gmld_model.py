@@ -152,3 +152,15 @@ def test_loss_falls_when_overfitting_one_pair(data_root: Path, tmp_path: Path) -
     losses = [trainer.train_step(one)["total"] for _ in range(30)]
     # the 1,500-point crop is redrawn every step, so this is a small set, not one fixed input
     assert np.mean(losses[-5:]) < 0.85 * np.mean(losses[:5])
+
+
+def test_validation_reports_recall_and_inlier_ratio(data_root: Path, tmp_path: Path) -> None:
+    from gmld_logs.model.train import load_pairs
+
+    trainer = Trainer(_config(data_root, tmp_path / "val"))
+    # the tiny set has no revisits 30 keyframes apart, so its training pairs stand in
+    pairs = load_pairs([data_root], evaluation=False, max_distance=4.0, min_overlap=0.3)
+    values = trainer.validate(pairs, limit=3)
+    assert values["pairs"] == 3
+    assert 0.0 <= values["recall"] <= 1.0
+    assert 0.0 <= values["inlier_ratio"] <= 1.0

@@ -34,6 +34,7 @@ from gmld_logs.model.pairs import (
     transforms_of,
 )
 from gmld_logs.model.registration import (
+    correspondence_inlier_ratio,
     inter_scan_distance,
     register_from_descriptors,
     top_correspondences,
@@ -133,6 +134,20 @@ def test_register_from_descriptors_recovers_transform() -> None:
     assert float(dist) == pytest.approx(0.0, abs=1e-6)
     T_soft, _ = register_from_descriptors(kp_a, desc, kp_b[perm], desc[perm], s=32, temperature=0.1)
     torch.testing.assert_close(T_soft, T, atol=1e-6, rtol=0)
+
+
+def test_correspondence_inlier_ratio_counts_matches_within_the_radius() -> None:
+    rng = np.random.default_rng(4)
+    src = torch.from_numpy(rng.normal(size=(40, 3)) * 10)
+    T = torch.from_numpy(_rigid(3))
+    dst = transform(T, src)
+    offsets = torch.zeros_like(dst)
+    offsets[:10, 0] = 0.59  # still inliers at 0.6 m
+    offsets[10:25, 1] = 0.61  # just outside
+    assert correspondence_inlier_ratio(src, dst + offsets, T) == pytest.approx(25 / 40)
+    assert correspondence_inlier_ratio(src, dst + offsets, T, radius=1.0) == 1.0
+    assert correspondence_inlier_ratio(src, dst, torch.eye(4, dtype=src.dtype)) < 0.1
+    assert np.isnan(correspondence_inlier_ratio(src[:0], dst[:0], T))
 
 
 # --- losses -------------------------------------------------------------------------------------
