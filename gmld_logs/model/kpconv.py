@@ -49,6 +49,15 @@ def _gather(feats: torch.Tensor, idx: torch.Tensor, pad: float = 0.0) -> torch.T
     return padded.index_select(0, idx.reshape(-1)).view(*idx.shape, feats.shape[1])
 
 
+def _same_kernel(a: KPConv, b: KPConv) -> bool:
+    """Whether two convolutions correlate neighbours identically (same kernel and sigma)."""
+    return (
+        a.sigma == b.sigma
+        and a.kernel.shape == b.kernel.shape
+        and bool(torch.equal(a.kernel, b.kernel))
+    )
+
+
 def _check_idx(name: str, idx: torch.Tensor, rows: int) -> None:
     if idx.ndim != 2 or idx.shape[0] != rows or idx.dtype != torch.int64:
         raise ValueError(f"{name} must be ({rows}, K) int64, got {tuple(idx.shape)} {idx.dtype}")
@@ -78,18 +87,56 @@ class KPConv(nn.Module):
         nn.init.kaiming_uniform_(self.weights, a=math.sqrt(5))
         self.bias = nn.Parameter(torch.zeros(out_channels)) if bias else None
 
+    def _chunk(self, k: int) -> int:
+        """Queries per chunk: the (chunk, K, P) intermediates stay cache-sized, which is much
+        faster on CPU than one large allocation per layer."""
+        return max(1, self.chunk_elements // max(k * self.kernel_size, 1))
+
+    def correlation(
+        self, query_points: torch.Tensor, support_points: torch.Tensor, neighbor_idx: torch.Tensor
+    ) -> list[torch.Tensor]:
+        """Kernel correlations ``max(0, 1 - |y - x_k| / sigma)`` of every neighbour ``y`` of
+        every query, per chunk of queries: ``[(chunk, K, P), ...]`` (no gradients: the kernel is
+        fixed and positions carry none). Convolutions with the same kernel (same size and
+        radius), sigma, points and neighbour lists can share them (see :meth:`forward`)."""
+        if query_points.ndim != 2 or query_points.shape[1] != 3:
+            raise ValueError(f"query_points must be (Q, 3), got {tuple(query_points.shape)}")
+        if support_points.ndim != 2 or support_points.shape[1] != 3:
+            raise ValueError(f"support_points must be (S, 3), got {tuple(support_points.shape)}")
+        _check_idx("neighbor_idx", neighbor_idx, query_points.shape[0])
+        n_query, k = neighbor_idx.shape
+        dtype = support_points.dtype
+        # Shadow point far away: zero correlation with every kernel point.
+        far = 1e6 * max(self.radius, 1.0)
+        s_pad = torch.cat([support_points, support_points.new_full((1, 3), far)])
+        kern = self.kernel.to(dtype)
+        # |y - x_k|^2 = [y, |y|^2, 1] @ [-2 x_k; 1; |x_k|^2]: one small matmul per chunk.
+        kmat = torch.cat([-2.0 * kern.T, kern.new_ones(1, len(kern)), (kern * kern).sum(1)[None]])
+        chunk = self._chunk(k)
+        out = []
+        with torch.no_grad():
+            for start in range(0, n_query, chunk):
+                idx = neighbor_idx[start : start + chunk]
+                n = len(idx)
+                rel = s_pad.index_select(0, idx.reshape(-1)).view(n, k, 3)
+                rel = rel - query_points[start : start + chunk, None]
+                lifted = torch.cat(
+                    [rel, (rel * rel).sum(-1, keepdim=True), rel.new_ones(n, k, 1)], -1
+                )
+                corr = (lifted.view(-1, 5) @ kmat).clamp_(min=0.0).sqrt_()
+                out.append(corr.mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0).view(n, k, -1))
+        return out
+
     def forward(
         self,
         query_points: torch.Tensor,
         support_points: torch.Tensor,
         support_feats: torch.Tensor,
         neighbor_idx: torch.Tensor,
+        correlation: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """``(Q, C_out)`` features at the query points (see the module's Shape section)."""
-        if query_points.ndim != 2 or query_points.shape[1] != 3:
-            raise ValueError(f"query_points must be (Q, 3), got {tuple(query_points.shape)}")
-        if support_points.ndim != 2 or support_points.shape[1] != 3:
-            raise ValueError(f"support_points must be (S, 3), got {tuple(support_points.shape)}")
+        """``(Q, C_out)`` features at the query points (see the module's Shape section);
+        ``correlation`` may pass :meth:`correlation` of the same points and neighbours."""
         n_support = support_points.shape[0]
         if support_feats.shape != (n_support, self.in_channels):
             raise ValueError(
@@ -97,35 +144,22 @@ class KPConv(nn.Module):
                 f"got {tuple(support_feats.shape)}"
             )
         _check_idx("neighbor_idx", neighbor_idx, query_points.shape[0])
-        n_query, k = neighbor_idx.shape
         dtype = support_feats.dtype
-        # Shadow point far away (zero correlation with every kernel point) and zero feature row.
-        far = 1e6 * max(self.radius, 1.0)
-        s_pad = torch.cat(
-            [support_points.to(dtype), support_points.new_full((1, 3), far).to(dtype)]
-        )
+        if correlation is None:
+            correlation = self.correlation(
+                query_points.to(dtype), support_points.to(dtype), neighbor_idx
+            )
+        n_query, k = neighbor_idx.shape
+        chunk = self._chunk(k)
+        if len(correlation) != -(-n_query // chunk):
+            raise ValueError(f"correlation has {len(correlation)} chunks, not {n_query} queries'")
         f_pad = torch.cat([support_feats, support_feats.new_zeros(1, self.in_channels)])
-        q_pts = query_points.to(dtype)
-        kern = self.kernel.to(dtype)
-        # |y - x_k|^2 = [y, |y|^2, 1] @ [-2 x_k; 1; |x_k|^2]: one small matmul per chunk.
-        kmat = torch.cat([-2.0 * kern.T, kern.new_ones(1, len(kern)), (kern * kern).sum(1)[None]])
         weights = self.weights.reshape(-1, self.out_channels)
-        # Chunks of queries keep the (chunk, K, P) intermediates cache-sized: much faster on CPU
-        # than one large allocation per layer.
-        chunk = max(1, self.chunk_elements // max(k * self.kernel_size, 1))
         outs = []
-        for start in range(0, n_query, chunk):
-            idx = neighbor_idx[start : start + chunk]
-            n, flat = len(idx), idx.reshape(-1)
-            with torch.no_grad():  # the kernel is fixed and positions carry no gradient
-                rel = s_pad.index_select(0, flat).view(n, k, 3) - q_pts[start : start + chunk, None]
-                lifted = torch.cat(
-                    [rel, (rel * rel).sum(-1, keepdim=True), rel.new_ones(n, k, 1)], -1
-                )
-                corr = (lifted.view(-1, 5) @ kmat).clamp_(min=0.0).sqrt_()
-                corr = corr.mul_(-1.0 / self.sigma).add_(1.0).clamp_(min=0.0).view(n, k, -1)
-            gathered = f_pad.index_select(0, flat).view(n, k, self.in_channels)
-            outs.append(torch.bmm(corr.transpose(1, 2), gathered).reshape(n, -1) @ weights)
+        for corr, start in zip(correlation, range(0, n_query, chunk), strict=True):
+            flat = neighbor_idx[start : start + chunk].reshape(-1)
+            gathered = f_pad.index_select(0, flat).view(len(corr), k, self.in_channels)
+            outs.append(torch.bmm(corr.transpose(1, 2), gathered).reshape(len(corr), -1) @ weights)
         if not outs:
             return support_feats.new_zeros(0, self.out_channels)
         out = outs[0] if len(outs) == 1 else torch.cat(outs)
@@ -190,9 +224,10 @@ class ConvBlock(nn.Module):
         s_points: torch.Tensor,
         s_feats: torch.Tensor,
         idx: torch.Tensor,
+        correlation: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """``(Q, out_dim)`` features at ``q_points``."""
-        return self.act(self.norm(self.conv(q_points, s_points, s_feats, idx)))
+        """``(Q, out_dim)`` features at ``q_points`` (``correlation``: see KPConv.forward)."""
+        return self.act(self.norm(self.conv(q_points, s_points, s_feats, idx, correlation)))
 
 
 def max_pool(feats: torch.Tensor, idx: torch.Tensor, chunk_elements: int = 1 << 20) -> torch.Tensor:
@@ -249,10 +284,12 @@ class ResidualBlock(nn.Module):
         s_points: torch.Tensor,
         s_feats: torch.Tensor,
         idx: torch.Tensor,
+        correlation: list[torch.Tensor] | None = None,
     ) -> torch.Tensor:
-        """``(Q, out_dim)`` features at ``q_points`` (Q = S unless strided)."""
+        """``(Q, out_dim)`` features at ``q_points`` (Q = S unless strided; ``correlation``:
+        see KPConv.forward)."""
         x = self.unary1(s_feats)
-        x = self.act(self.norm(self.conv(q_points, s_points, x, idx)))
+        x = self.act(self.norm(self.conv(q_points, s_points, x, idx, correlation)))
         x = self.unary2(x)
         short = max_pool(s_feats, idx) if self.strided else s_feats
         return self.act(x + self.shortcut(short))
@@ -323,11 +360,17 @@ class KPConvFPN(nn.Module):
         x = feats
         for level, blocks in enumerate(self.encoder):
             p, nb = pts[level], pyramid.neighbors[level]
+            shared: list[tuple[KPConv, list[torch.Tensor]]] = []  # the stage's own correlations
             for j, block in enumerate(cast(nn.ModuleList, blocks)):
                 if level > 0 and j == 0:
                     x = block(p, pts[level - 1], x, pyramid.subsampling[level - 1])
-                else:
-                    x = block(p, p, x, nb)
+                    continue
+                conv = cast(KPConv, block.conv)
+                corr = next((c for other, c in shared if _same_kernel(conv, other)), None)
+                if corr is None:
+                    corr = conv.correlation(p, p, nb)
+                    shared.append((conv, corr))
+                x = block(p, p, x, nb, correlation=corr)
             skips.append(x)
         sparse = x
         for i, block in enumerate(self.decoder):

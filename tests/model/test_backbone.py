@@ -146,6 +146,19 @@ def test_kpconv_shape_and_gradients(pyramid: Pyramid) -> None:
     torch.testing.assert_close(whole(pts, pts, feats, nb), out)  # chunking changes nothing
 
 
+def test_kpconv_shared_correlation_gives_the_same_features(pyramid: Pyramid) -> None:
+    pts, feats, nb = _kpconv_inputs(pyramid)
+    a = KPConv(6, 10, 15, radius=4.25 * VOXEL, sigma=2.0 * VOXEL)
+    b = KPConv(6, 10, 15, radius=4.25 * VOXEL, sigma=2.0 * VOXEL)  # other weights, same kernel
+    a.chunk_elements = b.chunk_elements = 15 * nb.shape[1] * 97
+    corr = a.correlation(pts, pts, nb)
+    assert len(corr) > 1 and not any(c.requires_grad for c in corr)
+    assert torch.equal(a(pts, pts, feats, nb, corr), a(pts, pts, feats, nb))
+    assert torch.equal(b(pts, pts, feats, nb, corr), b(pts, pts, feats, nb))
+    with pytest.raises(ValueError, match="chunks"):
+        a(pts, pts, feats, nb, corr[:-1])
+
+
 def test_kpconv_padding_contributes_nothing(pyramid: Pyramid) -> None:
     pts, feats, nb = _kpconv_inputs(pyramid)
     conv = KPConv(6, 10, 15, radius=4.25 * VOXEL, sigma=2.0 * VOXEL)
