@@ -76,6 +76,14 @@ def _summary(
     }
 
 
+def _number(value: float) -> str:
+    return "-" if np.isnan(value) else f"{value:.3f}"
+
+
+def _percent(value: float) -> str:
+    return "-" if np.isnan(value) else f"{value * 100:.1f} %"
+
+
 def evaluate(
     keyframes: pl.DataFrame, describer: Describer, max_pairs: int, s: int, seed: int = 0
 ) -> dict[str, dict[str, float]]:
@@ -150,8 +158,8 @@ def main() -> None:
             ).items():
                 print(
                     f"| {name} | {method} | {estimator} | {r['pairs']} | "
-                    f"{r['recall'] * 100:.1f} % | {r['te']:.3f} | {r['re']:.3f} | "
-                    f"{r['inlier_ratio'] * 100:.1f} % | {r['seconds']:.0f} |",
+                    f"{r['recall'] * 100:.1f} % | {_number(r['te'])} | {_number(r['re'])} | "
+                    f"{_percent(r['inlier_ratio'])} | {r['seconds']:.0f} |",
                     flush=True,
                 )
 
