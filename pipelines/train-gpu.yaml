@@ -30,7 +30,7 @@ train:
   pair_min_overlap: 0.3
   crop_radius: null
   max_points: null
-  positive_radius: 2.4
+  positive_radius: 0.6  # the CPU configuration's measured choice (docs/model.md); was 2.4
   overlap_threshold: 0.3
   num_correspondences: 256
   checkpoint_every: 500

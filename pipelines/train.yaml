@@ -3,6 +3,10 @@
 # clouds cropped to 40 m and at most 12k points during training. Learning rate 3e-4 decayed
 # exponentially by 0.95 every 1000 steps (the paper's "5e-5 decayed by 0.05 every 7 steps" is
 # ambiguous; a higher rate suits this short CPU schedule).
+# Positives: keypoint patches of radius 0.6 m (session 6; was 2.4 m, the keypoint spacing, whose
+# positives lie a median 2.1 m apart and whose training lowered the held-out inlier ratio from
+# 7.4 % to 2.8 % over 1,750 steps; see docs/model.md). The transformation loss stays out of this
+# schedule (warm-up 20,000 steps): with 0-7 % held-out SVD recall its matches are mostly wrong.
 train:
   model:
     voxel: 0.3
@@ -19,7 +23,7 @@ train:
     use_plane: true
   train_data: [data/train]
   val_data: [data/val]
-  out: runs/cpu-default
+  out: runs/cpu-r06
   init_from: gmld_logs/weights/gmld-cpu.pt   # continue from the shipped weights
   seed: 0
   steps: 20000
@@ -30,10 +34,10 @@ train:
   pair_min_overlap: 0.3
   crop_radius: 40.0
   max_points: 12000
-  positive_radius: 2.4
+  positive_radius: 0.6
   overlap_threshold: 0.3
   num_correspondences: 256
   checkpoint_every: 50
-  transform_warmup_steps: 2000
+  transform_warmup_steps: 20000
   val_every: 250
   val_pairs: 30

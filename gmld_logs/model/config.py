@@ -54,7 +54,7 @@ class TrainConfig(BaseModel):
     crop_radius: float | None = Field(40.0, description="Train on points within this radius.")
     max_points: int | None = Field(12000, description="... and at most this many (random).")
     augment: bool = True
-    positive_radius: float = Field(2.4, gt=0, description="Keypoint patch radius r (m).")
+    positive_radius: float = Field(0.6, gt=0, description="Keypoint patch radius r (m).")
     overlap_threshold: float = Field(0.3, gt=0, description="Patch points this close overlap.")
     num_correspondences: int = Field(256, ge=3, description="s: correspondences for SVD.")
     loss_circle: float = 1.0

@@ -236,8 +236,9 @@ def chamfer_loss(kp_a: torch.Tensor, kp_b: torch.Tensor, T_b_a: torch.Tensor) ->
 class GmldLoss(nn.Module):
     """``beta_circle L_circle + beta_t L_t + beta_c L_c`` (all weights 1.0 in the paper).
 
-    ``patch_radius`` and ``overlap_threshold_m`` define the keypoint-patch overlap (project
-    defaults: 2 m patches, 0.3 m, about the input voxel); ``s`` correspondences feed the SVD.
+    ``patch_radius`` and ``overlap_threshold_m`` define the keypoint-patch overlap (training
+    passes ``TrainConfig.positive_radius``, 0.6 m, and 0.3 m, about the input voxel); ``s``
+    correspondences feed the SVD.
     ``forward`` returns ``circle``, ``transformation``, ``chamfer``, ``total`` and detached
     diagnostics ``inter_scan_distance``, ``positives`` (positive keypoint pairs).
     """

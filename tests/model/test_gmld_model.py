@@ -141,7 +141,9 @@ def test_exact_resume(data_root: Path, tmp_path: Path) -> None:
 def test_loss_falls_when_overfitting_one_pair(data_root: Path, tmp_path: Path) -> None:
     # circle + Chamfer: the SVD term of untrained matches is noise (it joins after a warm-up);
     # 1e-3: at 3e-3 the loss spikes by 10-15 from step to step, and the test sat at its threshold
-    cfg = _config(data_root, tmp_path / "fit", augment=False, lr=1e-3)
+    # 2.4 m patches, as the test was calibrated: its 1,500-point VLP-16 crop is far sparser than
+    # the HDL-64E clouds the 0.6 m default was chosen on, and the loss there fell 37 -> 34 only
+    cfg = _config(data_root, tmp_path / "fit", augment=False, lr=1e-3, positive_radius=2.4)
     cfg = cfg.model_copy(update={"transform_warmup_steps": 10_000})
     trainer = Trainer(cfg)
     from gmld_logs.model.pairs import PairDataset
