@@ -17,12 +17,14 @@ from contextlib import contextmanager
 from functools import cache
 from pathlib import Path
 
-# mallopt parameters and glibc's defaults (the defaults are what ``kept_heap`` restores)
+# mallopt parameters. Once set, glibc's dynamic mmap threshold stays off for the process, so
+# ``kept_heap`` leaves the values that dynamic threshold reaches once large blocks have been
+# freed (its 64-bit maximum of 32 MiB, trim at twice that) and glibc's default top pad.
 _M_TRIM_THRESHOLD, _M_TOP_PAD, _M_MMAP_THRESHOLD = -1, -2, -3
-_GLIBC_DEFAULTS = {
-    _M_TRIM_THRESHOLD: 128 << 10,
+_AFTER_KEPT_HEAP = {
+    _M_TRIM_THRESHOLD: 64 << 20,
     _M_TOP_PAD: 128 << 10,
-    _M_MMAP_THRESHOLD: 128 << 10,
+    _M_MMAP_THRESHOLD: 32 << 20,
 }
 
 
@@ -59,8 +61,9 @@ def _mallopt() -> Callable[[int, int], int] | None:
 def kept_heap(trim_threshold: int = 1 << 30, mmap_threshold: int = 32 << 20) -> Iterator[None]:
     """Inside: blocks up to ``mmap_threshold`` come from the heap and freed heap pages are kept
     (up to ``trim_threshold``), so a loop that allocates and frees the same large tensors each
-    step reuses pages instead of faulting fresh ones in. On exit glibc's default thresholds come
-    back and the heap is trimmed. A no-op without glibc's ``mallopt``."""
+    step reuses pages instead of faulting fresh ones in. On exit the thresholds become those
+    glibc's dynamic threshold settles at after large frees (see ``_AFTER_KEPT_HEAP``) and the
+    heap is trimmed. A no-op without glibc's ``mallopt``."""
     mallopt = _mallopt()
     if mallopt is None:
         yield
@@ -71,7 +74,7 @@ def kept_heap(trim_threshold: int = 1 << 30, mmap_threshold: int = 32 << 20) -> 
     try:
         yield
     finally:
-        for param, value in _GLIBC_DEFAULTS.items():
+        for param, value in _AFTER_KEPT_HEAP.items():
             mallopt(param, value)
         release_freed_memory()
 
