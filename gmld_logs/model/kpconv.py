@@ -151,8 +151,11 @@ class KPConv(nn.Module):
             )
         n_query, k = neighbor_idx.shape
         chunk = self._chunk(k)
-        if len(correlation) != -(-n_query // chunk):
-            raise ValueError(f"correlation has {len(correlation)} chunks, not {n_query} queries'")
+        chunks = -(-n_query // chunk)
+        if len(correlation) != chunks:
+            raise ValueError(
+                f"correlation has {len(correlation)} chunks; {n_query} queries make {chunks}"
+            )
         f_pad = torch.cat([support_feats, support_feats.new_zeros(1, self.in_channels)])
         weights = self.weights.reshape(-1, self.out_channels)
         outs = []
