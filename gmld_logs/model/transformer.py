@@ -19,7 +19,9 @@ Choices the paper leaves open (see docs/method-notes.md):
 * Speed: each embedding term is a smooth function of one scalar, so it is evaluated on a fine 1-D
   grid per forward and linearly interpolated for the Ns^2 pairs (``GeometricEmbedding``'s
   ``lookup_table``, the default; bounded error, gradients reach the projections);
-  ``lookup_table=False`` is the exact reference. The attention runs over blocks of query rows, and
+  ``lookup_table=False`` is the exact reference. Without gradients on the CPU the lookup runs as
+  one fused numba kernel (:mod:`gmld_logs.model.embedding_kernel`, ``fused``; equal to the torch
+  operators to float rounding). The attention runs over blocks of query rows, and
   ``PlaneTransformer`` reuses its embedding buffer between no-grad calls.
 """
 
@@ -30,11 +32,20 @@ from collections.abc import Callable, Sequence
 from functools import partial
 from typing import Any, NamedTuple
 
+import numpy as np
 import torch
 from torch import nn
 from torch.nn import functional
 from torch.utils.checkpoint import checkpoint
 
+from gmld_logs.model.embedding_kernel import (
+    EUCLIDEAN,
+    MAHALANOBIS,
+    MAX_NEIGHBORS,
+    NORMAL_ANGLE,
+    PairTerms,
+    lookup_embedding,
+)
 from gmld_logs.model.keypoints import knn
 
 __all__ = [
@@ -303,7 +314,10 @@ class GeometricEmbedding(nn.Module):
     span 0..90 / 0..180 degrees, the Euclidean one the cloud's bounding-box diagonal; a distance
     table has at most ``table_size`` rows and values past it (Mahalanobis distances above about
     15,700 at the defaults, about 8 % of a keyframe's pairs) are computed exactly.
-    ``lookup_table=False`` computes every term exactly (the reference path).
+    ``lookup_table=False`` computes every term exactly (the reference path). ``fused`` (default):
+    no-grad CPU calls with at most ``MAX_NEIGHBORS`` triplet neighbours build the lookup-table
+    embedding in one numba pass instead of the chain of torch operators (the same tables and
+    formulas; about half the time on a HDL-64E keyframe); ``fused=False`` keeps the operators.
 
     Shape:
         forward(points (Ns, 3), covariances (Ns, 3, 3), normals (Ns, 3)) -> (Ns, Ns, dim);
@@ -326,6 +340,7 @@ class GeometricEmbedding(nn.Module):
         lookup_table: bool = True,
         table_step: float = 0.05,
         table_size: int = 1 << 16,
+        fused: bool = True,
     ) -> None:
         super().__init__()
         self.dim, self.sin_dim = dim, sin_dim or dim
@@ -337,6 +352,7 @@ class GeometricEmbedding(nn.Module):
         self.beta_m, self.beta_n, self.use_plane, self.reg = beta_m, beta_n, use_plane, reg
         self.chunk_pairs, self.use_checkpoint = chunk_pairs, use_checkpoint
         self.lookup_table, self.table_step, self.table_size = lookup_table, table_step, table_size
+        self.fused = fused
         self.proj_e = nn.Linear(self.sin_dim, dim)
         self.proj_a = nn.Linear(self.sin_dim, dim)
         self.proj_m = nn.Linear(self.sin_dim, dim) if use_plane else None
@@ -506,6 +522,61 @@ class GeometricEmbedding(nn.Module):
         torch.amax(tri, dim=1, out=out)
         return out.add_(pair.view(c, n, self.dim))
 
+    def _fused_lookup(
+        self,
+        points: torch.Tensor,
+        covariances: torch.Tensor,
+        normals: torch.Tensor,
+        nb_idx: torch.Tensor,
+        tables: _Tables,
+        pair_grids: list[_Grid],
+        angle_grid: _Grid,
+        out: torch.Tensor,
+    ) -> None:
+        """The no-grad lookup-table embedding on the CPU in one fused pass
+        (:mod:`gmld_logs.model.embedding_kernel`), written into ``out``."""
+        s, terms = self.sin_dim, self._pair_terms()
+        kinds = [EUCLIDEAN, MAHALANOBIS, NORMAL_ANGLE][: len(terms)]
+        phase = torch.zeros(s, dtype=torch.float32)
+        phase[1::2] = math.pi / 2
+        two_k = torch.arange(0, s, 2, dtype=torch.float32)
+        freqs = torch.stack(
+            [
+                (beta * torch.exp(two_k * (-math.log(10000.0) / s))).repeat_interleave(2)
+                for _, beta in terms
+            ]
+        )
+        pair_terms = PairTerms(
+            kinds=np.asarray(kinds, np.int64),
+            offsets=np.asarray([g.offset for g in pair_grids], np.int64),
+            rows=np.asarray([g.rows for g in pair_grids], np.int64),
+            inv_steps=np.asarray([g.inv_step for g in pair_grids], np.float32),
+            bounded=np.asarray([int(g.bounded) for g in pair_grids], np.int64),
+            weights=torch.stack([proj.weight.detach().T for proj, _ in terms])
+            .float()
+            .contiguous()
+            .numpy(),
+            freqs=freqs.numpy(),
+            phase=phase.numpy(),
+        )
+        if self.use_plane:  # as _lookup_rows computes them
+            angles = torch.arccos((normals @ normals.T).abs_().clamp_(max=1.0))
+        else:
+            angles = points.new_zeros((1, 1))  # unused
+        lookup_embedding(
+            points.float().numpy(),
+            covariances.float().numpy(),
+            angles.numpy(),
+            nb_idx.numpy(),
+            tables.pair.detach().float().numpy(),
+            pair_terms,
+            tables.angle.detach().float().numpy(),
+            angle_grid.inv_step,
+            self.reg,
+            out.numpy(),
+            torch.get_num_threads(),
+        )
+
     def table_error_bound(self) -> float:
         """Upper bound on the max abs difference between the lookup-table and the exact
         embedding, from the current weights: ``sum over terms of step^2 / 8 max|g''|``, with
@@ -573,7 +644,7 @@ class GeometricEmbedding(nn.Module):
         rows = max(1, self.chunk_pairs // n)
         grad = torch.is_grad_enabled()
         if self.lookup_table:
-            pair_grids, angle_grid = self._grids(points)
+            grids = pair_grids, angle_grid = self._grids(points)
             fn: Callable[..., torch.Tensor] = partial(
                 self._lookup_rows, pair_grids=pair_grids, angle_grid=angle_grid
             )
@@ -597,6 +668,9 @@ class GeometricEmbedding(nn.Module):
             return torch.cat(chunks)
         if out is None:
             out = points.new_empty((n, n, self.dim))
+        if self.lookup_table and self.fused and out.device.type == "cpu" and ka <= MAX_NEIGHBORS:
+            self._fused_lookup(points, covariances, normals, nb_idx, args[-1], *grids, out)
+            return out
         for start in range(0, n, rows):
             end = min(n, start + rows)
             if self.lookup_table:

@@ -314,16 +314,21 @@ def _exact_twin(emb: GeometricEmbedding) -> GeometricEmbedding:
     return twin
 
 
+@pytest.mark.parametrize("fused", [True, False])
 @pytest.mark.parametrize("use_plane", [True, False])
 @pytest.mark.parametrize("table_size", [1 << 16, 64])
-def test_lookup_embedding_matches_exact_within_bound(use_plane: bool, table_size: int) -> None:
+def test_lookup_embedding_matches_exact_within_bound(
+    use_plane: bool, table_size: int, fused: bool
+) -> None:
     torch.manual_seed(1)
     _, kp, cov, nrm = geometry_inputs(ns=60, seed=2)
     # a few far keypoints off the plane of the others: long distances, large Mahalanobis ones
     kp = torch.cat([kp, torch.tensor([[60.0, -5.0, 8.0], [-30.0, 40.0, -6.0]])])
     cov = torch.cat([cov, cov[:2]])
     nrm = torch.cat([nrm, nrm[:2]])
-    lut = GeometricEmbedding(32, sin_dim=16, use_plane=use_plane, table_size=table_size)
+    lut = GeometricEmbedding(
+        32, sin_dim=16, use_plane=use_plane, table_size=table_size, fused=fused
+    )
     assert lut.lookup_table  # the default
     exact = _exact_twin(lut)
     with torch.no_grad():
