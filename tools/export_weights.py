@@ -1,8 +1,11 @@
 """Export a training checkpoint as the package's shipped weights, with its model card data.
 
-Usage: .venv/bin/python tools/export_weights.py runs/cpu-default [--out WEIGHTS.pt]
-The card records the configuration, steps, training time, the last validation figures from the
-run's metrics, and the figures on the fixed reference sample (gmld_logs/model/reference.py).
+Usage: .venv/bin/python tools/export_weights.py runs/cpu-default [--checkpoint CKPT.pt]
+    [--out WEIGHTS.pt]
+The card records the configuration, steps, training time up to the checkpoint's step, the
+validation figures of that step from the run's metrics, and the figures on the fixed reference
+sample (gmld_logs/model/reference.py). ``--checkpoint`` exports a copy of an earlier checkpoint
+of the run (default: the run's latest, ``checkpoint.pt``).
 """
 
 from __future__ import annotations
@@ -26,29 +29,30 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("run", type=Path)
     parser.add_argument("--out", type=Path, default=ROOT / "gmld_logs" / "weights" / "gmld-cpu.pt")
+    parser.add_argument("--checkpoint", type=Path, default=None)
     args = parser.parse_args()
+    checkpoint = args.checkpoint or args.run / "checkpoint.pt"
+    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    step = int(state["step"])
     metrics = pl.read_parquet(args.run / "metrics" / "*.parquet")
-    train = metrics.filter(pl.col("split") == "train")
-    val = metrics.filter(pl.col("split") == "val")
-    last_val = {}
-    if val.height:
-        step = val["step"].max()
-        last_val = {
-            r["metric"]: r["value"]
-            for r in val.filter(pl.col("step") == step).iter_rows(named=True)
-        } | {"step": step}
-    state = torch.load(args.run / "checkpoint.pt", map_location="cpu", weights_only=False)
+    train = metrics.filter((pl.col("split") == "train") & (pl.col("step") <= step))
+    val = metrics.filter((pl.col("split") == "val") & (pl.col("step") == step))
+    last_val = {r["metric"]: r["value"] for r in val.iter_rows(named=True)}
+    if last_val:
+        last_val["step"] = step
+    else:
+        print(f"note: {args.run} has no validation at step {step}; the card records none")
     card = {
-        "trained_steps": int(state["step"]),
+        "trained_steps": step,
         "training_seconds": float(train.filter(pl.col("metric") == "seconds")["value"].sum()),
         "hardware": f"{platform.machine()}, {os.cpu_count()} CPU cores, torch {torch.__version__}",
         "config": json.loads((args.run / "config.json").read_text()),
         "last_validation": last_val,
     }
     tmp = args.out.with_suffix(".tmp")
-    export_weights(args.run / "checkpoint.pt", tmp, card)
+    export_weights(checkpoint, tmp, card)
     card["reference_sample"] = reference_figures(GmldDescriber(tmp))
-    export_weights(args.run / "checkpoint.pt", tmp, card)
+    export_weights(checkpoint, tmp, card)
     tmp.replace(args.out)
     print(json.dumps({k: v for k, v in card.items() if k != "config"}, indent=2))
     print(f"{args.out}: {args.out.stat().st_size / 1e6:.1f} MB")

@@ -315,9 +315,10 @@ class GeometricEmbedding(nn.Module):
     table has at most ``table_size`` rows and values past it (Mahalanobis distances above about
     15,700 at the defaults, about 8 % of a keyframe's pairs) are computed exactly.
     ``lookup_table=False`` computes every term exactly (the reference path). ``fused`` (default):
-    no-grad CPU calls with at most ``MAX_NEIGHBORS`` triplet neighbours build the lookup-table
-    embedding in one numba pass instead of the chain of torch operators (the same tables and
-    formulas; about half the time on a HDL-64E keyframe); ``fused=False`` keeps the operators.
+    no-grad float32 CPU calls with at most ``MAX_NEIGHBORS`` triplet neighbours build the
+    lookup-table embedding in one numba pass instead of the chain of torch operators (the same
+    tables and formulas; about half the time on a HDL-64E keyframe); ``fused=False`` keeps the
+    operators.
 
     Shape:
         forward(points (Ns, 3), covariances (Ns, 3, 3), normals (Ns, 3)) -> (Ns, Ns, dim);
@@ -668,7 +669,8 @@ class GeometricEmbedding(nn.Module):
             return torch.cat(chunks)
         if out is None:
             out = points.new_empty((n, n, self.dim))
-        if self.lookup_table and self.fused and out.device.type == "cpu" and ka <= MAX_NEIGHBORS:
+        fusable = out.device.type == "cpu" and out.dtype == torch.float32 and ka <= MAX_NEIGHBORS
+        if self.lookup_table and self.fused and fusable:
             self._fused_lookup(points, covariances, normals, nb_idx, args[-1], *grids, out)
             return out
         for start in range(0, n, rows):
