@@ -7,6 +7,8 @@
 # positives lie a median 2.1 m apart and whose training lowered the held-out inlier ratio from
 # 7.4 % to 2.8 % over 1,750 steps; see docs/model.md). The transformation loss stays out of this
 # schedule (warm-up 20,000 steps): with 0-7 % held-out SVD recall its matches are mostly wrong.
+# The shipped weights (session 7) are step 2,000 of runs/cpu-r06, which began from the earlier
+# shipped file (step 250 of runs/cpu-default; in git history before session 7).
 train:
   model:
     voxel: 0.3
