@@ -4,10 +4,10 @@
 operators that each stream (rows, Ns) planes through memory: the whole chain is memory-bound.
 :func:`lookup_embedding` computes the same thing one pair at a time (numba, parallel over the
 rows): the geometric scalars, the interpolated table rows, the exact values past a distance
-table and the triplet max, written once into the output. Same tables, same float32 formulas
-and the same order of the sums, so it agrees with the torch path to float rounding (the triplet
-angle comes from the cross product everywhere, which moves it by less than the torch path's
-own 5e-4 degree error).
+table and the triplet max, written once into the output. Same tables and the same float32
+formulas for the scalars, so it agrees with the torch path to float rounding: the sums of the
+table rows use fused multiply-adds, and the triplet angle is ``atan2(|a x b|, a . b)`` from a
+fitted polynomial (within 3e-7 rad of float64, less than the torch path's own 5e-4 degree).
 
 Shape:
     points (Ns, 3), covariances (Ns, 3, 3), normal_angles (Ns, Ns), nb_idx (Ns, ka)
@@ -110,8 +110,9 @@ def lookup_embedding(
 
 def _atan_coefficients(terms: int = 8) -> NDArray[np.float32]:
     """Coefficients ``c`` with ``atan(t) ~ t * sum_k c_k t^(2k)`` on ``[0, 1]``: a least-squares
-    fit at Chebyshev nodes (max error about 1e-8 in float64; float32 evaluation rounds to about
-    1e-7 rad). Replaces libm's ``atan2``, which is not vectorised and took most of the kernel."""
+    fit at Chebyshev nodes (max error 4e-8 in float64; evaluated in float32 by :func:`_angle`,
+    within 3e-7 rad of float64 ``atan2``). Replaces libm's ``atan2``, which is not vectorised:
+    three calls per pair cost about 0.1 s of 0.6 s on a HDL-64E keyframe (one thread)."""
     nodes = 0.5 + 0.5 * np.cos(np.pi * (np.arange(512) + 0.5) / 512)
     powers = nodes[:, None] ** (2 * np.arange(terms) + 1)
     coef, *_ = np.linalg.lstsq(powers, np.arctan(nodes), rcond=None)
