@@ -105,14 +105,22 @@ def sinusoidal_embedding(x: torch.Tensor, dim: int, beta: float) -> torch.Tensor
     return torch.stack([ang.sin(), ang.cos()], dim=-1).flatten(-2)
 
 
+def _sinusoid_phases(
+    dim: int, beta: float, like: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(freq, phase)`` (dim,) with ``sin(phase + x freq)`` = :func:`sinusoidal_embedding`
+    (``cos(a) = sin(a + pi/2)``), in ``like``'s dtype and device."""
+    two_k = torch.arange(0, dim, 2, dtype=like.dtype, device=like.device)
+    freq = (beta * torch.exp(two_k * (-math.log(10000.0) / dim))).repeat_interleave(2)
+    phase = torch.zeros(dim, dtype=like.dtype, device=like.device)
+    phase[1::2] = math.pi / 2
+    return freq, phase
+
+
 def _sinusoid_into(out: torch.Tensor, x: torch.Tensor, beta: float) -> None:
     """:func:`sinusoidal_embedding` written into ``out`` (..., dim) in two passes
     (``cos(a) = sin(a + pi/2)``); equal to it up to float rounding of the phase shift."""
-    dim = out.shape[-1]
-    two_k = torch.arange(0, dim, 2, dtype=x.dtype, device=x.device)
-    freq = (beta * torch.exp(two_k * (-math.log(10000.0) / dim))).repeat_interleave(2)
-    phase = torch.zeros(dim, dtype=x.dtype, device=x.device)
-    phase[1::2] = math.pi / 2
+    freq, phase = _sinusoid_phases(out.shape[-1], beta, x)
     torch.addcmul(phase, x[..., None], freq, out=out)
     out.sin_()
 
@@ -536,17 +544,9 @@ class GeometricEmbedding(nn.Module):
     ) -> None:
         """The no-grad lookup-table embedding on the CPU in one fused pass
         (:mod:`gmld_logs.model.embedding_kernel`), written into ``out``."""
-        s, terms = self.sin_dim, self._pair_terms()
+        terms = self._pair_terms()
         kinds = [EUCLIDEAN, MAHALANOBIS, NORMAL_ANGLE][: len(terms)]
-        phase = torch.zeros(s, dtype=torch.float32)
-        phase[1::2] = math.pi / 2
-        two_k = torch.arange(0, s, 2, dtype=torch.float32)
-        freqs = torch.stack(
-            [
-                (beta * torch.exp(two_k * (-math.log(10000.0) / s))).repeat_interleave(2)
-                for _, beta in terms
-            ]
-        )
+        phases = [_sinusoid_phases(self.sin_dim, beta, points) for _, beta in terms]
         pair_terms = PairTerms(
             kinds=np.asarray(kinds, np.int64),
             offsets=np.asarray([g.offset for g in pair_grids], np.int64),
@@ -557,8 +557,8 @@ class GeometricEmbedding(nn.Module):
             .float()
             .contiguous()
             .numpy(),
-            freqs=freqs.numpy(),
-            phase=phase.numpy(),
+            freqs=torch.stack([freq for freq, _ in phases]).numpy(),
+            phase=phases[0][1].numpy(),
         )
         if self.use_plane:  # as _lookup_rows computes them
             angles = torch.arccos((normals @ normals.T).abs_().clamp_(max=1.0))
