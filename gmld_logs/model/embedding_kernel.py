@@ -177,11 +177,10 @@ def _embed(
     zero, one, two = np.float32(0.0), np.float32(1.0), np.float32(2.0)
     a_last = angle_table.shape[0] - 2
     for i in prange(n):
-        a_row = np.empty(
-            (MAX_NEIGHBORS, n), np.int64
-        )  # triplet: table row, weights of it and the next
+        # triplet: table row, weights of it and of the next row; pair terms: the same
+        a_row = np.empty((MAX_NEIGHBORS, n), np.int64)
         a_w = np.empty((MAX_NEIGHBORS, 2, n), np.float32)
-        p_row = np.zeros((MAX_NEIGHBORS, n), np.int64)  # pair terms: stacked-table row, weights
+        p_row = np.zeros((MAX_NEIGHBORS, n), np.int64)  # rows of the stacked table
         p_w = np.zeros((MAX_NEIGHBORS, 2, n), np.float32)
         tail_j = np.empty(n_terms * n, np.int64)  # pairs past a distance table, and their term
         tail_t = np.empty(n_terms * n, np.int64)
