@@ -26,6 +26,7 @@ import torch
 from gmld_logs.ingest.session import ingest_log
 from gmld_logs.memory import kept_heap
 from gmld_logs.model.describer import GmldDescriber
+from gmld_logs.model.pairs import crop_cloud
 from gmld_logs.sim.simulate import SimulateOptions, simulate
 
 
@@ -35,6 +36,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--keyframes", type=int, default=8)
+    parser.add_argument(
+        "--crop-radius",
+        type=float,
+        default=40.0,
+        help="Describe points within this radius (m; the describe stage's default); 0: all.",
+    )
     parser.add_argument("--repeat", type=int, default=1, help="Passes over the keyframes.")
     parser.add_argument("--embedding", choices=["lookup", "exact"], default="lookup")
     parser.add_argument("--profile", type=int, default=0, help="Top operators to print.")
@@ -56,7 +63,7 @@ def main() -> None:
         ingest_log(out.log, Path(tmp) / "work")
         kf = pl.read_parquet(Path(tmp) / "work" / "keyframes" / "session_0.parquet")
     clouds = [np.asarray(p, np.float32) for p in kf["points"].to_list()]
-    describer = GmldDescriber(args.model, args.device)
+    describer = GmldDescriber(args.model, args.device, crop_radius=args.crop_radius or None)
     describer.model.transformer.embedding.lookup_table = args.embedding == "lookup"
     times, keypoints, faults = [], [], []
     with contextlib.nullcontext() if args.default_heap else kept_heap():
@@ -71,7 +78,10 @@ def main() -> None:
                 times.append(time.perf_counter() - t0)
                 faults.append(resource.getrusage(resource.RUSAGE_SELF).ru_minflt - faults0)
                 keypoints.append(len(found.keypoints))
-    voxelised = [len(describer.model.prepare(cloud).points[0]) for cloud in clouds[1:]]
+    voxelised = [
+        len(describer.model.prepare(crop_cloud(cloud, None, args.crop_radius or None)).points[0])
+        for cloud in clouds[1:]
+    ]
     peak_mb = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     print(
         "| device | threads | raw points | 0.3 m voxels | keypoints | time per keyframe (s) "

@@ -141,9 +141,15 @@ def main() -> None:
     )
     parser.add_argument("--max-pairs", type=int, default=200)
     parser.add_argument("--methods", default="gmld,fpfh")
+    parser.add_argument(
+        "--crop-radius",
+        type=float,
+        default=40.0,
+        help="Describe points within this radius (m; the describe stage's default); 0: all.",
+    )
     parser.add_argument("-s", type=int, default=256)
     args = parser.parse_args()
-    gmld = GmldDescriber(args.model)
+    gmld = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
     methods: dict[str, Describer] = {"gmld": gmld, "fpfh": FpfhDescriber(gmld)}
     balm = args.balm if args.balm.is_dir() else None
     print(

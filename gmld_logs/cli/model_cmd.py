@@ -53,6 +53,10 @@ def describe(
     method: Annotated[str, typer.Option(help="gmld (learned) or fpfh (classical).")] = "gmld",
     model: Annotated[Path | None, typer.Option(help="Weights file (default: shipped).")] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    crop_radius: Annotated[
+        float,
+        typer.Option(help="Describe points within this distance of the sensor (m); 0: all."),
+    ] = 40.0,
 ) -> int:
     """Keypoints and local descriptors for every keyframe -> WORK/descriptors/.
 
@@ -66,11 +70,14 @@ def describe(
     sessions = sorted(p.stem for p in (work / "keyframes").glob("*.parquet"))
     if not sessions:
         raise StageError(f"{work}: no keyframes tables; run `gmld ingest LOG... -o {work}` first")
+    if crop_radius < 0:
+        raise ConfigError(f"--crop-radius {crop_radius}: must be 0 (no crop) or positive")
+    gmld = GmldDescriber(model, device, crop_radius=crop_radius or None)
     describer: Describer
     if method == "gmld":
-        describer = GmldDescriber(model, device)
+        describer = gmld
     elif method == "fpfh":
-        describer = FpfhDescriber(GmldDescriber(model, device))
+        describer = FpfhDescriber(gmld)
     else:
         raise ConfigError(f"--method {method}: choose gmld or fpfh")
     console = Console(highlight=False)

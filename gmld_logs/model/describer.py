@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from gmld_logs.errors import ConfigError
 from gmld_logs.model.config import ModelConfig
 from gmld_logs.model.gmld_net import GmldNet, model_id
+from gmld_logs.model.pairs import crop_cloud
 from gmld_logs.stages.describe import KeyframeDescription
 
 DEFAULT_WEIGHTS = "gmld-cpu.pt"
@@ -54,18 +55,31 @@ def export_weights(checkpoint: Path, out: Path, card: dict[str, Any]) -> None:
 
 
 class GmldDescriber:
-    """Keypoints and 256-d descriptors from the learned model."""
+    """Keypoints and 256-d descriptors from the learned model.
+
+    ``crop_radius`` keeps only the points within that distance of the sensor (m) before the
+    model sees them, as training does; it is part of ``model_id``, so a work directory described
+    with another radius is described again.
+    """
 
     method = "gmld"
 
-    def __init__(self, weights: Path | None = None, device: str = "cpu") -> None:
+    def __init__(
+        self, weights: Path | None = None, device: str = "cpu", crop_radius: float | None = None
+    ) -> None:
+        if crop_radius is not None and not crop_radius > 0:
+            raise ConfigError(f"describe crop radius {crop_radius}: must be positive (metres)")
         self.model, self.card = load_weights(weights or default_weights(), device)
         self.device = torch.device(device)
-        self.model_id = model_id(self.model)
+        self.crop_radius = crop_radius
+        weights_id = model_id(self.model)
+        self.model_id = weights_id if crop_radius is None else f"{weights_id}-r{crop_radius:g}"
 
     @torch.no_grad()
     def describe(self, points: NDArray[np.float32]) -> KeyframeDescription:
         """Run the model on one keyframe's points (sensor frame)."""
+        if self.crop_radius is not None:
+            points = crop_cloud(points, None, self.crop_radius)
         out = self.model(self.model.prepare(points).to(self.device))
         return KeyframeDescription(
             out.keypoints.cpu().numpy().astype(np.float32),

@@ -60,7 +60,9 @@ def make_describer(cfg: MergeConfig) -> Describer:
     from gmld_logs.model.describer import GmldDescriber
     from gmld_logs.stages.fpfh import FpfhDescriber
 
-    gmld = GmldDescriber(cfg.describe.model, cfg.describe.device)
+    gmld = GmldDescriber(
+        cfg.describe.model, cfg.describe.device, crop_radius=cfg.describe.crop_radius
+    )
     return gmld if cfg.describe.method == "gmld" else FpfhDescriber(gmld)
 
 

@@ -21,6 +21,14 @@ class DescribeConfig(BaseModel):
     method: Literal["gmld", "fpfh"] = Field("gmld", description="Learned model or FPFH.")
     model: Path | None = Field(None, description="Weights file (default: the shipped weights).")
     device: str = Field("cpu", description="cpu or cuda.")
+    crop_radius: float | None = Field(
+        40.0,
+        gt=0,
+        description="Describe only the points within this distance of the sensor (m; null: all), "
+        "as the shipped weights were trained (40 m crops). tools/eval_registration.py, 30 pairs "
+        "per set: SVD recall 63/83/3 % uncropped, 93/90/13 % at 40 m (suburban-102, urban-101, "
+        "BALM), and 0.33 s a HDL-64E keyframe instead of 0.80 s.",
+    )
 
 
 class OutputConfig(BaseModel):
