@@ -57,6 +57,10 @@ def describe(
         float,
         typer.Option(help="Describe points within this distance of the sensor (m); 0: all."),
     ] = 40.0,
+    batch: Annotated[
+        int,
+        typer.Option(help="Keyframes prepared ahead of the model, by as many threads.", min=1),
+    ] = 1,
 ) -> int:
     """Keypoints and local descriptors for every keyframe -> WORK/descriptors/.
 
@@ -67,11 +71,11 @@ def describe(
     from gmld_logs.stages.describe import Describer, describe_session
     from gmld_logs.stages.fpfh import FpfhDescriber
 
+    if crop_radius < 0:
+        raise ConfigError(f"--crop-radius {crop_radius}: must be 0 (no crop) or positive")
     sessions = sorted(p.stem for p in (work / "keyframes").glob("*.parquet"))
     if not sessions:
         raise StageError(f"{work}: no keyframes tables; run `gmld ingest LOG... -o {work}` first")
-    if crop_radius < 0:
-        raise ConfigError(f"--crop-radius {crop_radius}: must be 0 (no crop) or positive")
     gmld = GmldDescriber(model, device, crop_radius=crop_radius or None)
     describer: Describer
     if method == "gmld":
@@ -88,7 +92,7 @@ def describe(
             def report(done: int, total: int, task: TaskID = task) -> None:
                 bar.update(task, completed=done, total=total)
 
-            new, kept = describe_session(work, session, describer, progress=report)
+            new, kept = describe_session(work, session, describer, progress=report, batch=batch)
             console.print(
                 f"{session}: {new} keyframes described, {kept} kept ({method}, "
                 f"model {describer.model_id})"

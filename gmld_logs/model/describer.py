@@ -18,6 +18,7 @@ from numpy.typing import NDArray
 from gmld_logs.errors import ConfigError
 from gmld_logs.model.config import ModelConfig
 from gmld_logs.model.gmld_net import GmldNet, model_id
+from gmld_logs.model.interfaces import Pyramid
 from gmld_logs.model.pairs import crop_cloud
 from gmld_logs.stages.describe import KeyframeDescription
 
@@ -75,15 +76,23 @@ class GmldDescriber:
         weights_id = model_id(self.model)
         self.model_id = weights_id if crop_radius is None else f"{weights_id}-r{crop_radius:g}"
 
-    @torch.no_grad()
-    def describe(self, points: NDArray[np.float32]) -> KeyframeDescription:
-        """Run the model on one keyframe's points (sensor frame)."""
+    def prepare(self, points: NDArray[np.float32]) -> Pyramid:
+        """The cropped, voxelised cloud and its neighbour pyramid (numpy/scipy; thread-safe)."""
         if self.crop_radius is not None:
             points = crop_cloud(points, None, self.crop_radius)
-        out = self.model(self.model.prepare(points).to(self.device))
+        return self.model.prepare(points)
+
+    @torch.no_grad()
+    def run(self, pyramid: Pyramid) -> KeyframeDescription:
+        """Run the model on a prepared keyframe."""
+        out = self.model(pyramid.to(self.device))
         return KeyframeDescription(
             out.keypoints.cpu().numpy().astype(np.float32),
             out.descriptors.cpu().numpy().astype(np.float32),
             out.covariances.cpu().numpy().astype(np.float32),
             out.normals.cpu().numpy().astype(np.float32),
         )
+
+    def describe(self, points: NDArray[np.float32]) -> KeyframeDescription:
+        """Run the model on one keyframe's points (sensor frame)."""
+        return self.run(self.prepare(points))

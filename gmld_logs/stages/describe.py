@@ -8,10 +8,12 @@ kept only for the same keyframe index and cloud stamp (a re-ingested log may ren
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Callable, Iterable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Protocol
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 import pyarrow as pa
@@ -19,7 +21,7 @@ import pyarrow.compute as pc
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 
-from gmld_logs.errors import SchemaError, StageError
+from gmld_logs.errors import ConfigError, SchemaError, StageError
 from gmld_logs.memory import kept_heap
 from gmld_logs.stages.scan_contexts import (
     ScanContextWriter,
@@ -56,6 +58,20 @@ class Describer(Protocol):
 
     def describe(self, points: NDArray[np.float32]) -> KeyframeDescription:
         """Keypoints and descriptors of one keyframe's points."""
+        ...
+
+
+@runtime_checkable
+class PreparingDescriber(Protocol):
+    """A describer whose CPU work on a cloud (``prepare``) can run ahead of its model (``run``):
+    ``describe(points) == run(prepare(points))``."""
+
+    def prepare(self, points: NDArray[np.float32]) -> Any:
+        """The model's input for one keyframe's points (CPU, thread-safe)."""
+        ...
+
+    def run(self, prepared: Any) -> KeyframeDescription:
+        """The description of a prepared keyframe."""
         ...
 
 
@@ -116,9 +132,19 @@ def _row(
 
 
 def describe_session(
-    work: Path, session: str, describer: Describer, progress: Progress | None = None
+    work: Path,
+    session: str,
+    describer: Describer,
+    progress: Progress | None = None,
+    batch: int = 1,
 ) -> tuple[int, int]:
-    """Describe every keyframe of ``session``; returns ``(described now, reused)``."""
+    """Describe every keyframe of ``session``; returns ``(described now, reused)``.
+
+    With ``batch`` > 1 and a :class:`PreparingDescriber`, up to ``batch`` keyframes are prepared
+    ahead of the model by as many threads (voxelisation and neighbour search overlap the model);
+    the rows are the same, in the same order."""
+    if batch < 1:
+        raise ConfigError(f"describe batch {batch}: must be at least 1")
     kf_path = work / "keyframes" / f"{session}.parquet"
     if not kf_path.exists():
         raise StageError(f"{kf_path}: no such keyframes table; run `gmld ingest` first")
@@ -131,7 +157,27 @@ def describe_session(
     previous = _previous(out, describer.model_id)
     writer = TableWriter("descriptors", out)
     places = ScanContextWriter(work, session)
+    preparer = describer if batch > 1 and isinstance(describer, PreparingDescriber) else None
+    pool = ThreadPoolExecutor(max_workers=batch) if preparer is not None else None
+    # keyframes in order: (keyframe, stamp, kept row or None, prepared-input future or points)
+    pending: deque[tuple[int, int, pa.Table | None, Any]] = deque()
     done = new = 0
+
+    def finish() -> None:
+        nonlocal done, new
+        keyframe, stamp, kept, job = pending.popleft()
+        if kept is None:
+            if preparer is not None and isinstance(job, Future):
+                found = preparer.run(job.result())
+            else:
+                found = describer.describe(job)
+            kept = _row(session, keyframe, stamp, describer, found)
+            new += 1
+        writer.write(kept)
+        done += 1
+        if progress is not None:
+            progress(done, total)
+
     with kept_heap():  # each keyframe frees and reallocates the same large tensors
         try:
             for keyframe, stamp, pts in keyframe_clouds(kf_path):
@@ -139,23 +185,28 @@ def describe_session(
                 if kept is None or kept["stamp_ns"][0].as_py() != stamp:
                     kept = None
                 placed = places.has(keyframe, stamp)
-                if kept is not None:
-                    writer.write(kept)
+                job: Any = None
                 if kept is None or not placed:  # decode the cloud only when it is needed
                     points = points_of(pts)
                     if not placed:
                         places.add(keyframe, stamp, points)
                     if kept is None:
-                        found = describer.describe(points)
-                        writer.write(_row(session, keyframe, stamp, describer, found))
-                        new += 1
-                done += 1
-                if progress is not None:
-                    progress(done, total)
+                        job = points
+                        if pool is not None and preparer is not None:
+                            job = pool.submit(preparer.prepare, points)
+                pending.append((keyframe, stamp, kept, job))
+                while len(pending) > (batch if pool is not None else 0):
+                    finish()
+            while pending:
+                finish()
         except BaseException:
+            if pool is not None:
+                pool.shutdown(wait=True, cancel_futures=True)
             writer.close(ok=False)
             places.close(ok=False)
             raise
+    if pool is not None:
+        pool.shutdown()
     writer.close()
     places.close()
     return new, done - new

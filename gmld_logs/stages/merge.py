@@ -248,7 +248,9 @@ def run_merge(
         elif describer.method != method:
             raise ConfigError(f"describer method {describer.method} != describe.method {method}")
         for s in names:
-            new, _kept = describe_session(work, s, describer, progress=report(f"describe {s}"))
+            new, _kept = describe_session(
+                work, s, describer, progress=report(f"describe {s}"), batch=cfg.describe.batch
+            )
             metrics.add("describe", "described", new, "count", session=s)
             if new == 0:
                 reused["describe"].append(s)

@@ -21,6 +21,12 @@ class DescribeConfig(BaseModel):
     method: Literal["gmld", "fpfh"] = Field("gmld", description="Learned model or FPFH.")
     model: Path | None = Field(None, description="Weights file (default: the shipped weights).")
     device: str = Field("cpu", description="cpu or cuda.")
+    batch: int = Field(
+        1,
+        ge=1,
+        description="Keyframes prepared (voxelised, neighbour pyramid built) ahead of the model "
+        "by as many threads; 1: one at a time.",
+    )
     crop_radius: float | None = Field(
         40.0,
         gt=0,

@@ -338,3 +338,14 @@ def test_subprocess_truncated_mcap_no_traceback(tmp_path: Path) -> None:
     lines = proc.stderr.splitlines()
     assert len(lines) == 1, proc.stderr
     assert lines[0].startswith("gmld: error: ") and str(log) in lines[0]
+
+
+@pytest.mark.parametrize(("option", "value"), [("--crop-radius", "-1"), ("--batch", "0")])
+def test_describe_bad_option_values(
+    option: str, value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = run_gmld(capsys, "describe", tmp_path, option, value)
+    assert code != 0
+    assert len(err.splitlines()) == 1, err
+    assert option in err
+    assert "Traceback" not in out + err

@@ -119,3 +119,79 @@ def test_a_renumbered_keyframe_is_described_again(work: Path, tmp_path: Path) ->
     moved = pc.add(table["stamp_ns"], pa.array([0, 1, 0], pa.int64()))
     write_table("keyframes", table.set_column(2, "stamp_ns", moved), path)
     assert describe_session(copy, "session_0", d) == (1, 2)  # keyframe 1 is another cloud now
+
+
+class PreparingDescriber(CountingDescriber):
+    """CountingDescriber split into prepare (records its thread) and run (records the order)."""
+
+    def __init__(self, model_id: str = "p1", fail_on: int | None = None) -> None:
+        super().__init__(model_id)
+        self.threads: list[str] = []
+        self.order: list[float] = []
+        self.fail_on = fail_on
+
+    def prepare(self, points: np.ndarray) -> np.ndarray:
+        import threading
+
+        self.threads.append(threading.current_thread().name)
+        if self.fail_on is not None and len(self.threads) == self.fail_on:
+            raise ValueError("prepare failed")
+        return points
+
+    def run(self, prepared: np.ndarray) -> KeyframeDescription:
+        self.order.append(float(prepared[0, 0]))
+        return self.describe(prepared)
+
+
+def _copy(work: Path, to: Path) -> Path:
+    """The work directory without the descriptors earlier tests wrote."""
+    import shutil
+
+    shutil.copytree(work, to, ignore=shutil.ignore_patterns("descriptors"))
+    return to
+
+
+def test_batched_describe_writes_the_same_rows(work: Path, tmp_path: Path) -> None:
+    one, three = _copy(work, tmp_path / "one"), _copy(work, tmp_path / "three")
+    plain, ahead = PreparingDescriber(), PreparingDescriber()
+    assert describe_session(one, "session_0", plain, batch=1) == (3, 0)
+    assert plain.threads == []  # batch 1: describe() on the calling thread
+    assert describe_session(three, "session_0", ahead, batch=3) == (3, 0)
+    assert len(ahead.threads) == 3
+    assert all(name != "MainThread" for name in ahead.threads)
+    a = read_descriptions(descriptors_path(one, "session_0", "counting"))
+    b = read_descriptions(descriptors_path(three, "session_0", "counting"))
+    assert [k for k, _ in a] == [k for k, _ in b] == [0, 1, 2]
+    for (_, x), (_, y) in zip(a, b, strict=True):
+        np.testing.assert_array_equal(x.keypoints, y.keypoints)
+        np.testing.assert_array_equal(x.descriptors, y.descriptors)
+    firsts = [float(d.keypoints[0, 0]) for _, d in b]
+    assert ahead.order == firsts  # the model ran in keyframe order
+
+
+def test_a_failing_prepare_writes_no_table(work: Path, tmp_path: Path) -> None:
+    copy = _copy(work, tmp_path / "w")
+    with pytest.raises(ValueError, match="prepare failed"):
+        describe_session(copy, "session_0", PreparingDescriber(fail_on=2), batch=2)
+    assert not descriptors_path(copy, "session_0", "counting").exists()
+
+
+def test_batch_below_one_is_refused(work: Path) -> None:
+    from gmld_logs.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="batch 0"):
+        describe_session(work, "session_0", CountingDescriber(), batch=0)
+
+
+def test_learned_describer_batched_equals_one_at_a_time(work: Path, tmp_path: Path) -> None:
+    from gmld_logs.model.describer import GmldDescriber
+
+    one, two = _copy(work, tmp_path / "one"), _copy(work, tmp_path / "two")
+    describer = GmldDescriber()
+    describe_session(one, "session_0", describer, batch=1)
+    describe_session(two, "session_0", describer, batch=2)
+    a = read_descriptions(descriptors_path(one, "session_0", "gmld"))
+    b = read_descriptions(descriptors_path(two, "session_0", "gmld"))
+    for (_, x), (_, y) in zip(a, b, strict=True):
+        np.testing.assert_allclose(x.keypoints, y.keypoints, atol=1e-5)
+        np.testing.assert_allclose(x.descriptors, y.descriptors, atol=1e-5)
