@@ -19,7 +19,7 @@ merge:
     model: null  # Weights file (default: the shipped weights).
     device: cpu  # cpu or cuda.
     batch: 1  # Keyframes prepared (voxelised, neighbour pyramid built) ahead of the model by as many threads; 1: one at a time.
-    crop_radius: 40.0  # Describe only the points within this distance of the sensor (m; null: all), as the shipped weights were trained (40 m crops). tools/eval_registration.py, 30 pairs per set: SVD recall 63/83/3 % uncropped, 93/90/13 % at 40 m (suburban-102, urban-101, BALM), and 0.33 s a HDL-64E keyframe instead of 0.80 s.
+    crop_radius: training  # Describe only the points within this distance of the sensor (m); training: the radius the weights were trained with (40 m for the shipped ones); null: all points. tools/eval_registration.py, 30 pairs per set: SVD recall 63/83/3 % uncropped, 93/90/13 % at 40 m (suburban-102, urban-101, BALM), and 0.33 s a HDL-64E keyframe instead of 0.80 s.
   candidates:
     method: gmld  # Descriptor method (gmld or fpfh).
     s: 256  # Smallest descriptor distances averaged.

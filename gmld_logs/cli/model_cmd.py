@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import typer
 from rich.console import Console
@@ -48,15 +48,33 @@ def train(
     return 0
 
 
+def _crop_radius(text: str) -> float | Literal["training"] | None:
+    """``--crop-radius``: 'training', 0 (no crop) or a positive distance."""
+    from gmld_logs.errors import ConfigError
+
+    if text == "training":
+        return "training"
+    try:
+        value = float(text)
+    except ValueError:
+        value = -1.0
+    if not value >= 0:
+        raise ConfigError(f"--crop-radius {text}: a distance (m), 0 (all points) or 'training'")
+    return value or None
+
+
 def describe(
     work: Annotated[Path, typer.Argument(help="Work directory written by gmld ingest.")],
     method: Annotated[str, typer.Option(help="gmld (learned) or fpfh (classical).")] = "gmld",
     model: Annotated[Path | None, typer.Option(help="Weights file (default: shipped).")] = None,
     device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
     crop_radius: Annotated[
-        float,
-        typer.Option(help="Describe points within this distance of the sensor (m); 0: all."),
-    ] = 40.0,
+        str,
+        typer.Option(
+            help="Describe points within this distance of the sensor (m); 'training': the "
+            "radius the weights were trained with; 0: all points."
+        ),
+    ] = "training",
     batch: Annotated[
         int,
         typer.Option(help="Keyframes prepared ahead of the model, by as many threads.", min=1),
@@ -71,12 +89,11 @@ def describe(
     from gmld_logs.stages.describe import Describer, describe_session
     from gmld_logs.stages.fpfh import FpfhDescriber
 
-    if crop_radius < 0:
-        raise ConfigError(f"--crop-radius {crop_radius}: must be 0 (no crop) or positive")
+    radius = _crop_radius(crop_radius)
     sessions = sorted(p.stem for p in (work / "keyframes").glob("*.parquet"))
     if not sessions:
         raise StageError(f"{work}: no keyframes tables; run `gmld ingest LOG... -o {work}` first")
-    gmld = GmldDescriber(model, device, crop_radius=crop_radius or None)
+    gmld = GmldDescriber(model, device, crop_radius=radius)
     describer: Describer
     if method == "gmld":
         describer = gmld

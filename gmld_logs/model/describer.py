@@ -9,7 +9,7 @@ from __future__ import annotations
 
 from importlib.resources import files
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -23,6 +23,7 @@ from gmld_logs.model.pairs import crop_cloud
 from gmld_logs.stages.describe import KeyframeDescription
 
 DEFAULT_WEIGHTS = "gmld-cpu.pt"
+TRAINING_CROP = "training"  # crop_radius: the radius the weights were trained with
 
 
 def default_weights() -> Path:
@@ -59,22 +60,35 @@ class GmldDescriber:
     """Keypoints and 256-d descriptors from the learned model.
 
     ``crop_radius`` keeps only the points within that distance of the sensor (m) before the
-    model sees them, as training does; it is part of ``model_id``, so a work directory described
-    with another radius is described again.
+    model sees them; ``"training"`` takes the radius the weights were trained with (their
+    card's ``config.crop_radius``; all points when the card names none). The radius is part of
+    ``model_id``, so a work directory described with another radius is described again.
     """
 
     method = "gmld"
 
     def __init__(
-        self, weights: Path | None = None, device: str = "cpu", crop_radius: float | None = None
+        self,
+        weights: Path | None = None,
+        device: str = "cpu",
+        crop_radius: float | Literal["training"] | None = None,
     ) -> None:
-        if crop_radius is not None and not crop_radius > 0:
+        path = weights or default_weights()
+        if isinstance(crop_radius, str) and crop_radius != TRAINING_CROP:
+            raise ConfigError(f"describe crop radius {crop_radius!r}: a distance (m) or 'training'")
+        if isinstance(crop_radius, float | int) and not crop_radius > 0:
             raise ConfigError(f"describe crop radius {crop_radius}: must be positive (metres)")
-        self.model, self.card = load_weights(weights or default_weights(), device)
+        self.model, self.card = load_weights(path, device)
+        radius: float | None
+        if isinstance(crop_radius, str):  # "training"
+            trained = self.card.get("config", {}).get("crop_radius")
+            radius = float(trained) if trained else None
+        else:
+            radius = None if crop_radius is None else float(crop_radius)
         self.device = torch.device(device)
-        self.crop_radius = crop_radius
+        self.crop_radius = radius
         weights_id = model_id(self.model)
-        self.model_id = weights_id if crop_radius is None else f"{weights_id}-r{crop_radius:g}"
+        self.model_id = weights_id if radius is None else f"{weights_id}-r{radius:g}"
 
     def prepare(self, points: NDArray[np.float32]) -> Pyramid:
         """The cropped, voxelised cloud and its neighbour pyramid (numpy/scipy; thread-safe)."""

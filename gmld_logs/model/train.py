@@ -30,6 +30,7 @@ from gmld_logs.model.pairs import (
     PairDataset,
     attach_ground_truth,
     clouds_of,
+    crop_cloud,
     load_ground_truth,
     load_keyframes,
     mine_pairs,
@@ -228,14 +229,17 @@ class Trainer:
 
     @torch.no_grad()
     def validate(self, data: PairSet, limit: int) -> dict[str, float]:
-        """Registration from descriptors alone on up to ``limit`` pairs within 5 m."""
+        """Registration from descriptors alone on up to ``limit`` pairs within 5 m, each cloud
+        cropped to ``crop_radius`` as the describe stage crops it (no point subsampling)."""
         self.model.eval()
         n = min(limit, data.pairs.height)
         rows = data.pairs.sample(n, seed=self.cfg.seed) if data.pairs.height > n else data.pairs
         re, te, inliers = [], [], []
         for i, j, T_flat in rows.iter_rows():
-            out_i = self.model(self.model.prepare(data.clouds[i]).to(self.device))
-            out_j = self.model(self.model.prepare(data.clouds[j]).to(self.device))
+            cloud_i = crop_cloud(data.clouds[i], None, self.cfg.crop_radius)
+            cloud_j = crop_cloud(data.clouds[j], None, self.cfg.crop_radius)
+            out_i = self.model(self.model.prepare(cloud_i).to(self.device))
+            out_j = self.model(self.model.prepare(cloud_j).to(self.device))
             T_est, _ = register_from_descriptors(
                 out_i.keypoints,
                 out_i.descriptors,

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, field_validator
 
 from gmld_logs.ingest.options import IngestOptions
 from gmld_logs.stages.candidates import CandidatesConfig
@@ -27,14 +27,21 @@ class DescribeConfig(BaseModel):
         description="Keyframes prepared (voxelised, neighbour pyramid built) ahead of the model "
         "by as many threads; 1: one at a time.",
     )
-    crop_radius: float | None = Field(
-        40.0,
-        gt=0,
-        description="Describe only the points within this distance of the sensor (m; null: all), "
-        "as the shipped weights were trained (40 m crops). tools/eval_registration.py, 30 pairs "
-        "per set: SVD recall 63/83/3 % uncropped, 93/90/13 % at 40 m (suburban-102, urban-101, "
-        "BALM), and 0.33 s a HDL-64E keyframe instead of 0.80 s.",
+    crop_radius: float | Literal["training"] | None = Field(
+        "training",
+        description="Describe only the points within this distance of the sensor (m); "
+        "training: the radius the weights were trained with (40 m for the shipped ones); null: "
+        "all points. tools/eval_registration.py, 30 pairs per set: SVD recall 63/83/3 % "
+        "uncropped, 93/90/13 % at 40 m (suburban-102, urban-101, BALM), and 0.33 s a HDL-64E "
+        "keyframe instead of 0.80 s.",
     )
+
+    @field_validator("crop_radius")
+    @classmethod
+    def _positive_radius(cls, value: float | str | None) -> float | str | None:
+        if isinstance(value, float | int) and value <= 0:
+            raise ValueError("must be positive (metres), 'training' or null")
+        return value
 
 
 class OutputConfig(BaseModel):

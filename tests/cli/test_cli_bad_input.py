@@ -340,7 +340,9 @@ def test_subprocess_truncated_mcap_no_traceback(tmp_path: Path) -> None:
     assert lines[0].startswith("gmld: error: ") and str(log) in lines[0]
 
 
-@pytest.mark.parametrize(("option", "value"), [("--crop-radius", "-1"), ("--batch", "0")])
+@pytest.mark.parametrize(
+    ("option", "value"), [("--crop-radius", "-1"), ("--crop-radius", "far"), ("--batch", "0")]
+)
 def test_describe_bad_option_values(
     option: str, value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -47,7 +47,28 @@ def test_crop_is_part_of_the_model_id() -> None:
     assert GmldDescriber(crop_radius=30.0).model_id != cropped.model_id
 
 
-@pytest.mark.parametrize("radius", [0.0, -5.0])
-def test_bad_crop_radius_is_refused(radius: float) -> None:
+def test_training_crop_is_the_radius_the_weights_were_trained_with() -> None:
+    describer = GmldDescriber(crop_radius="training")
+    assert describer.crop_radius == describer.card["config"]["crop_radius"] == 40.0
+    assert describer.model_id == GmldDescriber(crop_radius=40.0).model_id
+
+
+@pytest.mark.parametrize("radius", [0.0, -5.0, "train"])
+def test_bad_crop_radius_is_refused(radius: float | str) -> None:
     with pytest.raises(ConfigError, match="crop radius"):
-        GmldDescriber(crop_radius=radius)
+        GmldDescriber(crop_radius=radius)  # type: ignore[arg-type]
+
+
+def test_merge_config_crop_radius() -> None:
+    from pydantic import ValidationError
+
+    from gmld_logs.stages.merge_config import MergeConfig
+
+    assert MergeConfig().describe.crop_radius == "training"
+    assert (
+        MergeConfig.model_validate({"describe": {"crop_radius": None}}).describe.crop_radius is None
+    )
+    assert MergeConfig.model_validate({"describe": {"crop_radius": 30}}).describe.crop_radius == 30
+    for bad in (0, -1, "far"):
+        with pytest.raises(ValidationError):
+            MergeConfig.model_validate({"describe": {"crop_radius": bad}})
