@@ -67,6 +67,15 @@ def test_merge_writes_every_output_and_reuses_work(logs: list[Path], tmp_path: P
     metrics = pl.read_parquet(out / "metrics.parquet")
     stages = set(metrics.filter(pl.col("metric") == "seconds")["stage"])
     assert {"ingest", "describe", "candidates", "verify", "optimize", "export"} <= stages
+    phases = metrics.filter(pl.col("metric").str.starts_with("seconds/"))
+    assert {"seconds/load", "seconds/optimize", "seconds/scan_matching"} <= set(phases["metric"])
+    assert (phases["stage"] == "optimize").all()
+    assert (
+        phases["value"].sum()
+        <= metrics.filter((pl.col("stage") == "optimize") & (pl.col("metric") == "seconds"))[
+            "value"
+        ].sum()
+    )
     verification = pl.read_parquet(out / "verification.parquet")
     assert verification.height == first.candidates
     assert set(verification["reason"]) <= {
