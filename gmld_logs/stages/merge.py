@@ -290,8 +290,8 @@ def run_merge(
         "optimize", "error_without_scan_matching", result.error_without_scan_matching, "cost"
     )
     metrics.add("optimize", "error_final", result.final_error, "cost")
-    for phase, seconds in result.seconds.items():  # load, build, optimize, overlap, ...
-        metrics.add("optimize", f"seconds/{phase}", seconds, "s")
+    for phase, phase_s in result.seconds.items():  # load, build, optimize, overlap, ...
+        metrics.add("optimize", f"seconds/{phase}", phase_s, "s")
     for s, r in result.sessions.items():
         metrics.add("optimize", "connected", float(r.connected), "bool", session=s)
 
