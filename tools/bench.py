@@ -98,7 +98,7 @@ CASES: dict[str, Case] = {
         Case(
             "kitti00-all",
             "Every cloud of the kitti00 logs as a keyframe (one per 2 m): 513 + 511 + 382 + 578 "
-            "keyframes, the 4 x 500 speed target of issue 5 (about an hour on 2 cores)",
+            "keyframes, the 4 x 500 speed target of issue 5 (20-25 minutes on 2 cores)",
             _sessions(KITTI, 4),
             f"{KITTI}/ground_truth/ground_truth.parquet",
             "pipelines/bench/kitti00-all.yaml",
