@@ -49,6 +49,7 @@ def main() -> None:
         "config": json.loads((args.run / "config.json").read_text()),
         "last_validation": last_val,
     }
+    args.out.parent.mkdir(parents=True, exist_ok=True)
     tmp = args.out.with_suffix(".tmp")
     export_weights(checkpoint, tmp, card)
     card["reference_sample"] = reference_figures(GmldDescriber(tmp))
