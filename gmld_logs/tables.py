@@ -143,9 +143,9 @@ class TableWriter:
             self._ctx.__exit__(type(err), err, None)
             raise OutputError(f"{path}: cannot write ({err}); check the output directory") from err
 
-    def write(self, table: pa.Table) -> None:
-        """Append a batch of rows."""
-        self._writer.write_table(check_table(self.name, table))
+    def write(self, table: pa.Table, row_group_size: int | None = None) -> None:
+        """Append a batch of rows (in row groups of ``row_group_size`` rows; None: one group)."""
+        self._writer.write_table(check_table(self.name, table), row_group_size=row_group_size)
 
     def close(self, ok: bool = True) -> None:
         """Finish: rename into place when ``ok``, else discard the temporary file."""

@@ -55,6 +55,7 @@ def _partial_path(work: Path, table: str, session: str) -> Path:
 
 
 READ_ONCE_BUDGET_BYTES = 1 << 29
+WRITE_KEYFRAMES = 32  # keyframes (rounded up to whole row groups) buffered per Parquet write
 
 
 class CloudBuffer:
@@ -233,6 +234,9 @@ def _read_keyframes(
     total = source.info().topic(topics.points_topic)
     total_n = total.count if total else 0
     batch = _KeyframeBatch(session)
+    # Keyframes buffered per write (whole row groups): one Arrow table, check and write call
+    # a keyframe cost 14 % of ingest time with one-keyframe row groups.
+    buffered = options.batch_keyframes * max(1, -(-WRITE_KEYFRAMES // options.batch_keyframes))
     poses: list[NDArray[np.float64]] = []
     covs: list[NDArray[np.float64] | None] = []
     last_T: NDArray[np.float64] | None = None
@@ -280,11 +284,11 @@ def _read_keyframes(
         poses.append(T_odom_sensor)
         covs.append(track.covariances[nearest] if track.covariances is not None else None)
         last_T = T_odom_sensor
-        if len(batch.index) >= options.batch_keyframes:
-            writer.write(batch.table())
+        if len(batch.index) >= buffered:
+            writer.write(batch.table(), row_group_size=options.batch_keyframes)
             batch.clear()
     if batch.index:
-        writer.write(batch.table())
+        writer.write(batch.table(), row_group_size=options.batch_keyframes)
     stacked = np.stack(poses) if poses else np.zeros((0, 4, 4))
     return counts, stacked, covs, first_sensor
 

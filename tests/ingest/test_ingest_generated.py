@@ -154,6 +154,33 @@ def test_default_information_follows_the_sigma_options(tmp_path: Path) -> None:
     assert t["keyframes"]["intensity"].to_list() == [None, None, None]
 
 
+@pytest.mark.parametrize(("batch_keyframes", "write_keyframes", "groups"), [
+    (1, 32, [1] * 7),  # the default: one keyframe a row group, all in one write
+    (1, 2, [1] * 7),  # several writes of two keyframes each
+    (3, 2, [3, 3, 1]),  # buffering rounds up to whole row groups
+])
+def test_keyframe_row_groups_follow_batch_keyframes(
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    batch_keyframes: int,
+    write_keyframes: int,
+    groups: list[int],
+) -> None:
+    import pyarrow.parquet as pq
+
+    import gmld_logs.ingest.session as session_module
+
+    monkeypatch.setattr(session_module, "WRITE_KEYFRAMES", write_keyframes)
+    log = odom_log(np.random.default_rng(4), n=7)
+    work = _ingest(tmp_path, log.builder, batch_keyframes=batch_keyframes)
+    meta = pq.ParquetFile(work / "keyframes" / "sess.parquet").metadata
+    assert [meta.row_group(g).num_rows for g in range(meta.num_row_groups)] == groups
+    kf = _read(work)["keyframes"]
+    assert kf["keyframe"].to_list() == list(range(7))
+    for k in range(7):
+        np.testing.assert_array_equal(_points(kf["points"][k]), log.clouds[k])
+
+
 # --- interpolation ----------------------------------------------------------------------------
 
 
