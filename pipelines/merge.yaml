@@ -82,7 +82,7 @@ merge:
     overlap_candidates: 20  # Nearest other-session keyframes per keyframe whose overlap is computed.
     lm_max_iterations: 100  # Levenberg-Marquardt iterations.
     lm_relative_tolerance: 1.0e-05  # LM relative error decrease.
-    num_threads: 1  # Threads for kd-tree searches (OpenMP; >1 pays off on idle cores only).
+    num_threads: 2  # Threads for kd-tree searches and covariances (OpenMP; the stage runs alone, so as many as the cores: 2 halve a 12,000-point batch search on 2 cores).
   output:
     map_voxel: 0.5  # Voxel of the merged map cloud (m).
     with_inputs: false  # Copy the input channels into merged.mcap.

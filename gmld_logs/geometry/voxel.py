@@ -3,23 +3,48 @@
 from __future__ import annotations
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
+
+
+@njit(cache=True, nogil=True)
+def _first_appearance(keys: NDArray[np.int64]) -> tuple[NDArray[np.int64], int]:
+    """Number the distinct rows of ``keys (n, 3)`` in order of first appearance, with an
+    open-addressing hash table (linear probing, at most half full): O(n), no sort."""
+    n = keys.shape[0]
+    size = 1
+    while size < 2 * n:
+        size *= 2
+    mask = size - 1
+    slot_row = np.full(size, -1, np.int64)  # first row of the voxel in each slot
+    slot_id = np.empty(size, np.int64)
+    inverse = np.empty(n, np.int64)
+    count = 0
+    for i in range(n):
+        x, y, z = keys[i, 0], keys[i, 1], keys[i, 2]
+        h = (x * 73856093) ^ (y * 19349663) ^ (z * 83492791)
+        h = (h ^ (h >> 29)) * 0x27D4EB2F165667C5  # mix the high bits into the slot
+        j = (h ^ (h >> 32)) & mask
+        while True:
+            r = slot_row[j]
+            if r < 0:
+                slot_row[j] = i
+                slot_id[j] = count
+                inverse[i] = count
+                count += 1
+                break
+            if keys[r, 0] == x and keys[r, 1] == y and keys[r, 2] == z:
+                inverse[i] = slot_id[j]
+                break
+            j = (j + 1) & mask
+    return inverse, count
 
 
 def voxel_indices(points: NDArray[np.floating], voxel: float) -> tuple[NDArray[np.int64], int]:
     """``(inverse, n_voxels)``: the voxel of each point, numbered in order of first appearance."""
-    keys = np.floor(np.asarray(points, dtype=np.float64) / voxel).astype(np.int64)
-    keys -= keys.min(axis=0)
-    dims = keys.max(axis=0) + 1  # one int64 key per voxel: sorting 1-D is much faster than rows
-    if float(np.prod(dims.astype(np.float64))) < 2.0**62:
-        linear = (keys[:, 0] * dims[1] + keys[:, 1]) * dims[2] + keys[:, 2]
-        _, first, inverse = np.unique(linear, return_index=True, return_inverse=True)
-    else:  # a grid too large for one int64 key: unique rows (slower, same result)
-        _, first, inverse = np.unique(keys, axis=0, return_index=True, return_inverse=True)
-    order = np.argsort(first, kind="stable")  # renumber voxels by their first point
-    rank = np.empty_like(order)
-    rank[order] = np.arange(len(order))
-    return rank[inverse.reshape(-1)], len(order)
+    keys = np.floor(np.asarray(points, dtype=np.float64).reshape(-1, 3) / voxel).astype(np.int64)
+    inverse, count = _first_appearance(keys)
+    return inverse, int(count)
 
 
 def voxel_downsample(

@@ -130,9 +130,10 @@ class OptimizeConfig(BaseModel):
     lm_max_iterations: int = Field(100, ge=1, description="Levenberg-Marquardt iterations.")
     lm_relative_tolerance: float = Field(1e-5, gt=0, description="LM relative error decrease.")
     num_threads: int = Field(
-        1,
+        2,
         ge=1,
-        description="Threads for kd-tree searches (OpenMP; >1 pays off on idle cores only).",
+        description="Threads for kd-tree searches and covariances (OpenMP; the stage runs alone, "
+        "so as many as the cores: 2 halve a 12,000-point batch search on 2 cores).",
     )
 
 

@@ -35,6 +35,7 @@ from numpy.typing import NDArray
 
 from gmld_logs.geometry.se3 import inverse
 from gmld_logs.geometry.voxel import voxel_downsample
+from gmld_logs.stages.gicp_kernel import quadratic_terms
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
@@ -247,6 +248,25 @@ def gicp_quadratic(
     return GicpQuadratic(X0, 0.5 * float(np.sum(Mr * res)), G, 0.5 * (Q + Q.T), n)
 
 
+def gicp_expansion(
+    target: GicpCloud,
+    source: GicpCloud,
+    T_target_source: F64,
+    max_distance: float,
+    num_threads: int = 1,
+) -> GicpQuadratic:
+    """:func:`find_correspondences` then :func:`gicp_quadratic` in one pass over the
+    correspondences (:mod:`gmld_logs.stages.gicp_kernel`): the same expansion to rounding,
+    without the (m, 3, 3) intermediates."""
+    X0 = np.array(T_target_source[:3, :4], dtype=np.float64)
+    moved = source.points @ X0[:, :3].T + X0[:, 3]
+    index, _ = nearest_neighbors(target.tree, moved, max_distance, num_threads)
+    E0, G, Q, n = quadratic_terms(
+        source.points, source.covariances, target.points, target.covariances, index, X0
+    )
+    return GicpQuadratic(X0, E0, G, Q, n)
+
+
 def gicp_linearize(
     target: GicpCloud, source: GicpCloud, T_target_source: F64, corr: Correspondences
 ) -> GicpLinearization:
@@ -317,11 +337,10 @@ class ScanMatchingFactor:
         correspondences and their Mahalanobis matrices take about 90 bytes each)."""
         tag = delta.tobytes()
         if self._quadratic is None or tag != self._corr_at:
-            corr = find_correspondences(
+            self._corr_at = tag
+            self._quadratic = gicp_expansion(
                 self.target, self.source, delta, self.max_distance, self.num_threads
             )
-            self._corr_at = tag
-            self._quadratic = gicp_quadratic(self.target, self.source, delta, corr)
         return self._quadratic
 
     def evaluate(self, pose_target: F64, pose_source: F64) -> tuple[F64, F64, F64]:

@@ -29,6 +29,7 @@ from gmld_logs.stages.scan_factor import (
     GicpCloud,
     find_correspondences,
     gicp_error,
+    gicp_expansion,
     gicp_linearize,
     gicp_quadratic,
     scan_matching_factor,
@@ -347,6 +348,23 @@ def _two_clouds(voxel: float = 1.0) -> tuple[GicpCloud, GicpCloud, F64, F64]:
     # Perturb the source pose: the factor is evaluated off the optimum.
     Tj_off = _perturb(Tj, np.array([0.01, -0.02, 0.03]), np.array([0.2, -0.1, 0.05]))
     return target, source, Ti, Tj_off
+
+
+def test_fused_expansion_equals_the_numpy_path() -> None:
+    """The one-pass kernel the factors use gives the numpy path's E0, G, Q and inliers."""
+    target, source, Ti, Tj = _two_clouds()
+    for delta in (
+        inverse(Ti) @ Tj,
+        _perturb(inverse(Ti) @ Tj, np.array([0.04, 0.02, -0.05]), np.array([0.4, 0.3, -0.2])),
+    ):
+        corr = find_correspondences(target, source, delta, 1.0)
+        expected = gicp_quadratic(target, source, delta, corr)
+        fused = gicp_expansion(target, source, delta, 1.0)
+        assert fused.num_inliers == expected.num_inliers == len(corr.source) > 100
+        assert pytest.approx(expected.E0, rel=1e-10) == fused.E0
+        for mine, theirs in ((fused.G, expected.G), (fused.Q, expected.Q)):
+            np.testing.assert_allclose(mine, theirs, rtol=1e-9, atol=1e-9 * abs(theirs).max())
+        np.testing.assert_array_equal(fused.X0, expected.X0)
 
 
 def test_scan_factor_matches_small_gicp_and_finite_differences() -> None:
