@@ -20,6 +20,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
@@ -91,24 +92,47 @@ def core_numbers(adj: BoolArray) -> tuple[IntArray, IntArray]:
     return core, order
 
 
+@njit(cache=True, nogil=True)
+def _grow_cliques(adj: BoolArray, core: IntArray, rank: IntArray, starts: IntArray) -> IntArray:
+    """Greedy cliques from ``starts`` in turn (each adds the candidate of highest ``rank``,
+    the first on ties); the largest, padded with -1 (the loop of :func:`_greedy_clique`)."""
+    n = adj.shape[0]
+    best = np.full(n + 1, -1, np.int64)
+    best_size = 0
+    clique = np.empty(n + 1, np.int64)
+    cand = np.empty(n, np.bool_)
+    for v in starts:
+        if core[v] + 1 <= best_size:
+            break  # sorted by core: no later start can do better
+        size = 1
+        clique[0] = v
+        for w in range(n):
+            cand[w] = adj[v, w] and core[w] >= best_size
+        while True:
+            u = -1
+            for w in range(n):
+                if cand[w] and (u < 0 or rank[w] > rank[u]):
+                    u = w
+            if u < 0:
+                break
+            clique[size] = u
+            size += 1
+            for w in range(n):
+                cand[w] = cand[w] and adj[u, w]
+        if size > best_size:
+            best_size = size
+            best[:size] = clique[:size]
+    return best[:best_size]
+
+
 def _greedy_clique(adj: BoolArray, core: IntArray, max_starts: int = 64) -> list[int]:
     """Best of greedy cliques grown from the ``max_starts`` vertices of highest core number."""
     n = len(adj)
     deg = adj.sum(1)
-    rank = core * (n + 1) + deg  # prefer deep cores, then degree
-    best: list[int] = []
-    for v in np.argsort(-rank, kind="stable")[:max_starts]:
-        if core[v] + 1 <= len(best):
-            break  # sorted by core: no later start can do better
-        clique = [int(v)]
-        cand = adj[v] & (core >= len(best))
-        while cand.any():
-            u = int(np.argmax(np.where(cand, rank, -1)))
-            clique.append(u)
-            cand &= adj[u]
-        if len(clique) > len(best):
-            best = clique
-    return best
+    rank = (core * (n + 1) + deg).astype(np.int64)  # prefer deep cores, then degree
+    starts = np.argsort(-rank, kind="stable")[:max_starts].astype(np.int64)
+    grown = _grow_cliques(np.ascontiguousarray(adj, np.bool_), core.astype(np.int64), rank, starts)
+    return [int(v) for v in grown]
 
 
 def _bitsets(adj: BoolArray) -> list[int]:
