@@ -47,6 +47,7 @@ from numpy.typing import NDArray
 
 from gmld_logs.errors import LogReadError, OutputError, SchemaError, StageError
 from gmld_logs.geometry import se3
+from gmld_logs.geometry.voxel import cell_sums
 from gmld_logs.io.g2o import PoseGraph, write_g2o
 from gmld_logs.io.mcap_writer import Ros2McapWriter
 from gmld_logs.io.messages import line_markers, marker_array, path_message, tf_message
@@ -265,22 +266,22 @@ class VoxelAccumulator:
 
     def add(self, points: NDArray[np.floating[Any]]) -> None:
         """Add ``(n, 3)`` points (non-finite ones are dropped); ``ValueError`` outside the grid."""
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        pts = pts[np.isfinite(pts).all(axis=1)]
-        if len(pts) == 0:
-            return
-        cells = np.floor(pts / self.voxel)
-        if np.abs(cells).max() >= _OFFSET:
+        try:
+            cells, sums, counts = cell_sums(points, self.voxel, limit=_OFFSET)
+        except ValueError:
+            pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+            far = np.abs(pts[np.isfinite(pts).all(axis=1)]).max()
             raise ValueError(
-                f"points reach {np.abs(pts).max():.0f} m from the map origin, beyond the "
+                f"points reach {far:.0f} m from the map origin, beyond the "
                 f"{_OFFSET * self.voxel:.0f} m a {self.voxel} m voxel grid covers"
-            )
-        c = cells.astype(np.int64) + _OFFSET
+            ) from None
+        if len(cells) == 0:
+            return
+        c = cells + _OFFSET
         keys = (c[:, 0] << (2 * _BITS)) | (c[:, 1] << _BITS) | c[:, 2]
-        reduced = _reduce(keys, pts, np.ones(len(pts)))
-        self._pending.append(reduced)
-        self._pending_rows += len(reduced[0])
-        self.points_added += len(pts)
+        self._pending.append((keys, sums, counts))
+        self._pending_rows += len(keys)
+        self.points_added += int(counts.sum())
         if self._pending_rows > max(len(self._keys), 1 << 18):
             self._flush()
 

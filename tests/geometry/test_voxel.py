@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gmld_logs.geometry.voxel import voxel_downsample, voxel_indices
+from gmld_logs.geometry.voxel import cell_sums, voxel_downsample, voxel_indices
 
 
 def _reference(points: np.ndarray, voxel: float) -> list[int]:
@@ -37,3 +37,18 @@ def test_voxel_downsample_means_each_cell_in_order() -> None:
     )
     np.testing.assert_allclose(mean_intensity, [2.0, 3.0, 5.0])
     assert voxel_indices(np.zeros((0, 3)), 1.0)[1] == 0
+
+
+def test_cell_sums_skip_non_finite_points_and_match_the_voxel_means() -> None:
+    rng = np.random.default_rng(4)
+    points = rng.normal(0.0, 10.0, (5000, 3))
+    points[::50, 1] = np.nan
+    points[7::50, 2] = np.inf
+    cells, sums, counts = cell_sums(points, 0.5)
+    finite = points[np.isfinite(points).all(axis=1)]
+    assert counts.sum() == len(finite)
+    (means,) = voxel_downsample(finite, 0.5)
+    np.testing.assert_allclose(sums / counts[:, None], means, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(cells, np.floor(means / 0.5).astype(np.int64))
+    with pytest.raises(ValueError, match="voxels"):
+        cell_sums(np.array([[0.0, 0.0, 0.0], [1e6, 0.0, 0.0]]), 1.0, limit=1e5)
