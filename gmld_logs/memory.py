@@ -59,6 +59,17 @@ def _mallopt() -> Callable[[int, int], int] | None:
     return fn
 
 
+def keep_heap_pages(trim_threshold: int = 1 << 30, mmap_threshold: int = 32 << 20) -> None:
+    """:func:`kept_heap`'s settings for the rest of the process (a describe worker process, which
+    runs nothing else). A no-op without glibc's ``mallopt``."""
+    mallopt = _mallopt()
+    if mallopt is None:
+        return
+    mallopt(_M_MMAP_THRESHOLD, mmap_threshold)
+    mallopt(_M_TRIM_THRESHOLD, trim_threshold)
+    mallopt(_M_TOP_PAD, 64 << 20)
+
+
 @contextmanager
 def kept_heap(trim_threshold: int = 1 << 30, mmap_threshold: int = 32 << 20) -> Iterator[None]:
     """Inside: blocks up to ``mmap_threshold`` come from the heap and freed heap pages are kept
@@ -70,9 +81,7 @@ def kept_heap(trim_threshold: int = 1 << 30, mmap_threshold: int = 32 << 20) -> 
     if mallopt is None:
         yield
         return
-    mallopt(_M_MMAP_THRESHOLD, mmap_threshold)
-    mallopt(_M_TRIM_THRESHOLD, trim_threshold)
-    mallopt(_M_TOP_PAD, 64 << 20)
+    keep_heap_pages(trim_threshold, mmap_threshold)
     try:
         yield
     finally:

@@ -79,6 +79,12 @@ def describe(
         int,
         typer.Option(help="Keyframes prepared ahead of the model, by as many threads.", min=1),
     ] = 1,
+    workers: Annotated[
+        int,
+        typer.Option(
+            help="Processes describing keyframes at once (CPU), sharing torch's threads.", min=1
+        ),
+    ] = 1,
 ) -> int:
     """Keypoints and local descriptors for every keyframe -> WORK/descriptors/.
 
@@ -101,17 +107,31 @@ def describe(
         describer = FpfhDescriber(gmld)
     else:
         raise ConfigError(f"--method {method}: choose gmld or fpfh")
+    pool = None
+    if workers > 1:
+        import torch
+
+        from gmld_logs.stages.describe_workers import DescriberSpec, DescribeWorkers
+
+        spec = DescriberSpec("gmld" if method == "gmld" else "fpfh", model, device, radius)
+        pool = DescribeWorkers(spec, workers, max(1, torch.get_num_threads() // workers))
     console = Console(highlight=False)
-    with progress_bar(console) as bar:
-        for session in sessions:
-            task = bar.add_task(f"describe {session}", total=None)
+    try:
+        with progress_bar(console) as bar:
+            for session in sessions:
+                task = bar.add_task(f"describe {session}", total=None)
 
-            def report(done: int, total: int, task: TaskID = task) -> None:
-                bar.update(task, completed=done, total=total)
+                def report(done: int, total: int, task: TaskID = task) -> None:
+                    bar.update(task, completed=done, total=total)
 
-            new, kept = describe_session(work, session, describer, progress=report, batch=batch)
-            console.print(
-                f"{session}: {new} keyframes described, {kept} kept ({method}, "
-                f"model {describer.model_id})"
-            )
+                new, kept = describe_session(
+                    work, session, describer, progress=report, batch=batch, workers=pool
+                )
+                console.print(
+                    f"{session}: {new} keyframes described, {kept} kept ({method}, "
+                    f"model {describer.model_id})"
+                )
+    finally:
+        if pool is not None:
+            pool.close()
     return 0

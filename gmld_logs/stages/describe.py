@@ -13,7 +13,7 @@ from collections.abc import Callable, Iterable
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol, runtime_checkable
+from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
 
 import numpy as np
 import pyarrow as pa
@@ -36,6 +36,9 @@ from gmld_logs.tables import (
     points_of,
     read_table,
 )
+
+if TYPE_CHECKING:
+    from gmld_logs.stages.describe_workers import DescribeWorkers
 
 Progress = Callable[[int, int], None]
 
@@ -137,8 +140,13 @@ def describe_session(
     describer: Describer,
     progress: Progress | None = None,
     batch: int = 1,
+    workers: DescribeWorkers | None = None,
 ) -> tuple[int, int]:
     """Describe every keyframe of ``session``; returns ``(described now, reused)``.
+
+    With ``workers`` (a pool of processes holding the same describer) up to twice as many
+    keyframes as workers are described at once, in the worker processes; the rows are the same,
+    in the same order (``batch`` is then ignored).
 
     With ``batch`` > 1 and a :class:`PreparingDescriber`, up to ``batch`` keyframes are prepared
     ahead of the model by as many threads (voxelisation and neighbour search overlap the model);
@@ -157,8 +165,13 @@ def describe_session(
     previous = _previous(out, describer.model_id)
     writer = TableWriter("descriptors", out)
     places = ScanContextWriter(work, session)
-    preparer = describer if batch > 1 and isinstance(describer, PreparingDescriber) else None
+    preparer = (
+        describer
+        if workers is None and batch > 1 and isinstance(describer, PreparingDescriber)
+        else None
+    )
     pool = ThreadPoolExecutor(max_workers=batch) if preparer is not None else None
+    window = 2 * workers.workers if workers is not None else batch if pool is not None else 0
     # keyframes in order: (keyframe, stamp, kept row or None, prepared-input future or points)
     pending: deque[tuple[int, int, pa.Table | None, Any]] = deque()
     done = new = 0
@@ -167,7 +180,9 @@ def describe_session(
         nonlocal done, new
         keyframe, stamp, kept, job = pending.popleft()
         if kept is None:
-            if preparer is not None and isinstance(job, Future):
+            if workers is not None and isinstance(job, Future):
+                found = workers.result(job, f"{kf_path}: keyframe {keyframe}")
+            elif preparer is not None and isinstance(job, Future):
                 found = preparer.run(job.result())
             else:
                 found = describer.describe(job)
@@ -192,14 +207,19 @@ def describe_session(
                         places.add(keyframe, stamp, points)
                     if kept is None:
                         job = points
-                        if pool is not None and preparer is not None:
+                        if workers is not None:
+                            job = workers.submit(points)
+                        elif pool is not None and preparer is not None:
                             job = pool.submit(preparer.prepare, points)
                 pending.append((keyframe, stamp, kept, job))
-                while len(pending) > (batch if pool is not None else 0):
+                while len(pending) > window:
                     finish()
             while pending:
                 finish()
         except BaseException:
+            for *_, job in pending:
+                if isinstance(job, Future):
+                    job.cancel()
             if pool is not None:
                 pool.shutdown(wait=True, cancel_futures=True)
             writer.close(ok=False)

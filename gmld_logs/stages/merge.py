@@ -23,6 +23,7 @@ from gmld_logs.errors import ConfigError
 from gmld_logs.ingest.session import ingest_log, session_id
 from gmld_logs.stages.candidates import run_candidates
 from gmld_logs.stages.describe import Describer, describe_session
+from gmld_logs.stages.describe_workers import DescriberSpec, DescribeWorkers
 from gmld_logs.stages.export import MergedSession, write_merged_outputs
 from gmld_logs.stages.ingest_cache import is_ingested, record_ingested
 from gmld_logs.stages.merge_config import MergeConfig
@@ -55,15 +56,23 @@ class MergeSummary:
     accepted_by: dict[str, int] = field(default_factory=dict)  # loop closures by initial guess
 
 
+def describer_spec(cfg: MergeConfig) -> DescriberSpec:
+    """The describer the configuration asks for, as the describe workers build it."""
+    d = cfg.describe
+    return DescriberSpec(d.method, d.model, d.device, d.crop_radius)
+
+
 def make_describer(cfg: MergeConfig) -> Describer:
     """The describer the configuration asks for."""
-    from gmld_logs.model.describer import GmldDescriber
-    from gmld_logs.stages.fpfh import FpfhDescriber
+    return describer_spec(cfg).build()
 
-    gmld = GmldDescriber(
-        cfg.describe.model, cfg.describe.device, crop_radius=cfg.describe.crop_radius
-    )
-    return gmld if cfg.describe.method == "gmld" else FpfhDescriber(gmld)
+
+def describe_workers(cfg: MergeConfig) -> DescribeWorkers:
+    """The pool of ``describe.workers`` processes, torch's threads shared among them."""
+    import torch
+
+    threads = max(1, torch.get_num_threads() // cfg.describe.workers)
+    return DescribeWorkers(describer_spec(cfg), cfg.describe.workers, threads)
 
 
 def _session_names(logs: Sequence[Path]) -> list[str]:
@@ -243,17 +252,31 @@ def run_merge(
 
     method = cfg.describe.method
     with metrics.timed("describe"):
+        workers = None
         if describer is None:
             describer = make_describer(cfg)
+            if cfg.describe.workers > 1:
+                workers = describe_workers(cfg)
         elif describer.method != method:
             raise ConfigError(f"describer method {describer.method} != describe.method {method}")
-        for s in names:
-            new, _kept = describe_session(
-                work, s, describer, progress=report(f"describe {s}"), batch=cfg.describe.batch
-            )
-            metrics.add("describe", "described", new, "count", session=s)
-            if new == 0:
-                reused["describe"].append(s)
+        elif cfg.describe.workers > 1:
+            raise ConfigError("describe.workers > 1 needs the describer the configuration names")
+        try:
+            for s in names:
+                new, _kept = describe_session(
+                    work,
+                    s,
+                    describer,
+                    progress=report(f"describe {s}"),
+                    batch=cfg.describe.batch,
+                    workers=workers,
+                )
+                metrics.add("describe", "described", new, "count", session=s)
+                if new == 0:
+                    reused["describe"].append(s)
+        finally:
+            if workers is not None:
+                workers.close()
 
     cand_cfg = cfg.candidates.model_copy(update={"method": method})
     with metrics.timed("candidates"):

@@ -27,6 +27,12 @@ class DescribeConfig(BaseModel):
         description="Keyframes prepared (voxelised, neighbour pyramid built) ahead of the model "
         "by as many threads; 1: one at a time.",
     )
+    workers: int = Field(
+        1,
+        ge=1,
+        description="Processes describing keyframes at once on the CPU, each with its share of "
+        "torch's threads (1: the stage's own process with all of them).",
+    )
     crop_radius: float | Literal["training"] | None = Field(
         "training",
         description="Describe only the points within this distance of the sensor (m); "

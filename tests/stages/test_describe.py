@@ -195,3 +195,35 @@ def test_learned_describer_batched_equals_one_at_a_time(work: Path, tmp_path: Pa
     for (_, x), (_, y) in zip(a, b, strict=True):
         np.testing.assert_allclose(x.keypoints, y.keypoints, atol=1e-5)
         np.testing.assert_allclose(x.descriptors, y.descriptors, atol=1e-5)
+
+
+def test_worker_processes_write_the_rows_of_one_process(work: Path, tmp_path: Path) -> None:
+    """describe.workers: the same keyframes, in order, with the same keypoints and descriptors
+    (to float rounding: a worker runs torch with one thread)."""
+    from gmld_logs.model.describer import GmldDescriber
+    from gmld_logs.stages.describe_workers import DescriberSpec, DescribeWorkers
+
+    one, pool = _copy(work, tmp_path / "one"), _copy(work, tmp_path / "pool")
+    describer = GmldDescriber(crop_radius="training")
+    assert describe_session(one, "session_0", describer) == (3, 0)
+    with DescribeWorkers(DescriberSpec("gmld", None, "cpu", "training"), 2) as workers:
+        assert describe_session(pool, "session_0", describer, workers=workers) == (3, 0)
+        assert describe_session(pool, "session_0", describer, workers=workers) == (0, 3)
+    a = read_descriptions(descriptors_path(one, "session_0", "gmld"))
+    b = read_descriptions(descriptors_path(pool, "session_0", "gmld"))
+    assert [k for k, _ in a] == [k for k, _ in b] == [0, 1, 2]
+    for (_, x), (_, y) in zip(a, b, strict=True):
+        assert len(x.keypoints) == len(y.keypoints) > 0
+        np.testing.assert_allclose(x.keypoints, y.keypoints, atol=1e-4)
+        np.testing.assert_allclose(x.descriptors, y.descriptors, atol=1e-4)
+        np.testing.assert_allclose(x.covariances, y.covariances, atol=1e-4)
+
+
+def test_worker_processes_are_for_the_cpu() -> None:
+    from gmld_logs.errors import ConfigError
+    from gmld_logs.stages.describe_workers import DescriberSpec, DescribeWorkers
+
+    with pytest.raises(ConfigError, match="workers"):
+        DescribeWorkers(DescriberSpec("gmld", None, "cuda", "training"), 2)
+    with pytest.raises(ConfigError, match="at least 2"):
+        DescribeWorkers(DescriberSpec("gmld", None, "cpu", "training"), 1)
