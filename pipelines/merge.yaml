@@ -19,7 +19,7 @@ merge:
     model: null  # Weights file (default: the shipped weights).
     device: cpu  # cpu or cuda.
     batch: 1  # Keyframes prepared (voxelised, neighbour pyramid built) ahead of the model by as many threads; 1: one at a time.
-    workers: 1  # Processes describing keyframes at once on the CPU, each with its share of torch's threads (1: the stage's own process with all of them).
+    workers: 1  # Processes describing keyframes at once on the CPU, each with its share of torch's threads (1: the stage's own process with all of them). On 2 cores, 2 workers of one thread described kitti00-all keyframes 13-15 % faster (0.31-0.34 s against 0.37-0.39 s a keyframe) after a start of about 4 s.
     crop_radius: training  # Describe only the points within this distance of the sensor (m); training: the radius the weights were trained with (40 m for the shipped ones); null: all points. tools/eval_registration.py, 30 pairs per set: SVD recall 63/83/3 % uncropped, 93/90/13 % at 40 m (suburban-102, urban-101, BALM), and 0.33 s a HDL-64E keyframe instead of 0.80 s.
   candidates:
     method: gmld  # Descriptor method (gmld or fpfh).

@@ -113,8 +113,8 @@ class DescribeWorkers:
             return job.result()
         except BrokenProcessPool as err:
             raise StageError(
-                f"{where}: a describe worker process died (out of memory?); set "
-                "describe.workers to 1"
+                f"{where}: a describe worker process stopped ({err}); out of memory? set "
+                "describe.workers to 1 to describe in this process"
             ) from err
 
     def close(self) -> None:

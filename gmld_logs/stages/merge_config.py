@@ -31,7 +31,9 @@ class DescribeConfig(BaseModel):
         1,
         ge=1,
         description="Processes describing keyframes at once on the CPU, each with its share of "
-        "torch's threads (1: the stage's own process with all of them).",
+        "torch's threads (1: the stage's own process with all of them). On 2 cores, 2 workers "
+        "of one thread described kitti00-all keyframes 13-15 % faster (0.31-0.34 s against "
+        "0.37-0.39 s a keyframe) after a start of about 4 s.",
     )
     crop_radius: float | Literal["training"] | None = Field(
         "training",
