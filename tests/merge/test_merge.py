@@ -130,3 +130,10 @@ def test_same_session_names_are_refused(logs: list[Path], tmp_path: Path) -> Non
     twin.symlink_to(logs[0])
     with pytest.raises(ConfigError, match="rename one of the logs"):
         run_merge([logs[0], twin], tmp_path / "out", _config())  # type: ignore[arg-type]
+
+
+def test_describe_workers_need_the_configured_describer(logs: list[Path], tmp_path: Path) -> None:
+    cfg = _config()
+    cfg = cfg.model_copy(update={"describe": cfg.describe.model_copy(update={"workers": 2})})  # type: ignore[attr-defined]
+    with pytest.raises(ConfigError, match="workers"):
+        run_merge(logs[:2], tmp_path / "out", cfg, describer=FpfhDescriber())  # type: ignore[arg-type]
