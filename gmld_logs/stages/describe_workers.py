@@ -83,22 +83,19 @@ class DescribeWorkers:
         self.spec = spec
         self.threads = threads
         self._pool: ProcessPoolExecutor | None = None  # started on the first keyframe
+        self._saved_env: str | None = None
 
     def _start(self) -> ProcessPoolExecutor:
-        env_threads = os.environ.get("OMP_NUM_THREADS")
-        os.environ["OMP_NUM_THREADS"] = str(self.threads)  # inherited by the spawned workers
-        try:
-            return ProcessPoolExecutor(
-                max_workers=self.workers,
-                mp_context=multiprocessing.get_context("spawn"),
-                initializer=_start_worker,
-                initargs=(self.spec, self.threads),
-            )
-        finally:
-            if env_threads is None:
-                del os.environ["OMP_NUM_THREADS"]
-            else:
-                os.environ["OMP_NUM_THREADS"] = env_threads
+        # The executor spawns its processes on demand, at later submits: the thread count their
+        # OpenMP and BLAS runtimes read at start-up stays in the environment until close().
+        self._saved_env = os.environ.get("OMP_NUM_THREADS")
+        os.environ["OMP_NUM_THREADS"] = str(self.threads)
+        return ProcessPoolExecutor(
+            max_workers=self.workers,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_start_worker,
+            initargs=(self.spec, self.threads),
+        )
 
     def submit(self, points: NDArray[np.float32]) -> Future[KeyframeDescription]:
         """Describe ``points`` in a worker (the processes start on the first call)."""
@@ -122,6 +119,10 @@ class DescribeWorkers:
         if self._pool is not None:
             self._pool.shutdown(wait=True, cancel_futures=True)
             self._pool = None
+            if self._saved_env is None:
+                os.environ.pop("OMP_NUM_THREADS", None)
+            else:
+                os.environ["OMP_NUM_THREADS"] = self._saved_env
 
     def __enter__(self) -> DescribeWorkers:
         return self
