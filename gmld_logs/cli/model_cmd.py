@@ -109,12 +109,10 @@ def describe(
         raise ConfigError(f"--method {method}: choose gmld or fpfh")
     pool = None
     if workers > 1:
-        import torch
-
         from gmld_logs.stages.describe_workers import DescriberSpec, DescribeWorkers
 
         spec = DescriberSpec("gmld" if method == "gmld" else "fpfh", model, device, radius)
-        pool = DescribeWorkers(spec, workers, max(1, torch.get_num_threads() // workers))
+        pool = DescribeWorkers.sharing_threads(spec, workers)
     console = Console(highlight=False)
     try:
         with progress_bar(console) as bar:

@@ -85,6 +85,13 @@ class DescribeWorkers:
         self._pool: ProcessPoolExecutor | None = None  # started on the first keyframe
         self._saved_env: str | None = None
 
+    @classmethod
+    def sharing_threads(cls, spec: DescriberSpec, workers: int) -> DescribeWorkers:
+        """``workers`` processes with an equal share of torch's threads (at least one each)."""
+        import torch
+
+        return cls(spec, workers, max(1, torch.get_num_threads() // workers))
+
     def _start(self) -> ProcessPoolExecutor:
         # The executor spawns its processes on demand, at later submits: the thread count their
         # OpenMP and BLAS runtimes read at start-up stays in the environment until close().

@@ -69,10 +69,7 @@ def make_describer(cfg: MergeConfig) -> Describer:
 
 def describe_workers(cfg: MergeConfig) -> DescribeWorkers:
     """The pool of ``describe.workers`` processes, torch's threads shared among them."""
-    import torch
-
-    threads = max(1, torch.get_num_threads() // cfg.describe.workers)
-    return DescribeWorkers(describer_spec(cfg), cfg.describe.workers, threads)
+    return DescribeWorkers.sharing_threads(describer_spec(cfg), cfg.describe.workers)
 
 
 def _session_names(logs: Sequence[Path]) -> list[str]:
