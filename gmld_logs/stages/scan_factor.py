@@ -19,8 +19,10 @@ source pose, ``r_1..6 = V^T b / sqrt(l)`` and ``r_7 = sqrt(2 E - b^T H^+ b)`` gi
 scaled by ``scale`` (0.01 in the paper). Correspondences and Mahalanobis matrices are refreshed
 at every linearisation; the error evaluations between two linearisations (Levenberg-Marquardt
 trying steps) keep them, as gtsam_points' factors do with a fused-covariance cache. With them
-fixed the cost is an exact quadratic in ``T[:3, :4]`` (:class:`GicpQuadratic`), built with two
-matrix products per linearisation, so those evaluations cost nothing per point.
+fixed the cost is an exact quadratic in ``T[:3, :4]`` (:class:`GicpQuadratic`), so those
+evaluations cost nothing per point. The factors build it in one numba pass over the
+correspondences (:func:`gicp_expansion`); :func:`find_correspondences` and
+:func:`gicp_quadratic` are the same computation in numpy, kept as its reference.
 """
 
 from __future__ import annotations
