@@ -38,6 +38,11 @@ def load_weights(path: Path, device: str = "cpu") -> tuple[GmldNet, dict[str, An
             f"{path}: no such weights file; train one with `gmld train` or pass "
             "--model to a weights file"
         )
+    if torch.device(device).type == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            f"device {device}: this torch ({torch.__version__}) sees no CUDA device; use "
+            "--device cpu, or install a CUDA build of torch"
+        )
     try:
         state = torch.load(path, map_location=device, weights_only=False)
         model = GmldNet(ModelConfig(**state["model_config"]))

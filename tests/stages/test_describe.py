@@ -227,3 +227,15 @@ def test_worker_processes_are_for_the_cpu() -> None:
         DescribeWorkers(DescriberSpec("gmld", None, "cuda", "training"), 2)
     with pytest.raises(ConfigError, match="at least 2"):
         DescribeWorkers(DescriberSpec("gmld", None, "cpu", "training"), 1)
+
+
+def test_cuda_without_a_cuda_device_is_a_config_error() -> None:
+    import torch
+
+    from gmld_logs.errors import ConfigError
+    from gmld_logs.model.describer import GmldDescriber
+
+    if torch.cuda.is_available():
+        pytest.skip("this machine has a CUDA device")
+    with pytest.raises(ConfigError, match="no CUDA device"):
+        GmldDescriber(device="cuda")
