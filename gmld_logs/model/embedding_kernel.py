@@ -21,6 +21,7 @@ from typing import NamedTuple
 
 import numba
 import numpy as np
+import torch
 from numba import njit, prange
 from numpy.typing import NDArray
 
@@ -87,6 +88,7 @@ def lookup_embedding(
     if out.shape != (n, n, pair_table.shape[1]) or out.dtype != np.float32:
         raise ValueError(f"out must be float32 ({n}, {n}, {pair_table.shape[1]}), got {out.shape}")
     cov6 = np.ascontiguousarray(covariances.reshape(n, 9)[:, [0, 1, 2, 4, 5, 8]], dtype=np.float32)
+    torch_threads = torch.get_num_threads()  # first: launching numba's OpenMP layer sets it
     previous = numba.get_num_threads()
     limit = numba.config.NUMBA_NUM_THREADS  # type: ignore[attr-defined]
     numba.set_num_threads(max(1, min(threads, limit)))
@@ -106,6 +108,11 @@ def lookup_embedding(
         )
     finally:
         numba.set_num_threads(previous)
+        # numba's OpenMP layer shares torch's OpenMP runtime: launching it and setting numba's
+        # count set the calling thread's OpenMP count too, which torch's operators then use
+        # (one-thread describe workers and training runs found themselves on two threads).
+        if torch.get_num_threads() != torch_threads:
+            torch.set_num_threads(torch_threads)
 
 
 def _atan_coefficients(terms: int = 8) -> NDArray[np.float32]:

@@ -86,6 +86,24 @@ def test_fused_writes_into_the_buffer_and_keeps_numba_threads() -> None:
     assert numba.get_num_threads() == before
 
 
+@pytest.mark.skipif(
+    numba.config.NUMBA_NUM_THREADS < 2, reason="needs numba to default to 2+ threads (2+ cores)"
+)
+def test_fused_keeps_torch_threads() -> None:
+    """A one-thread caller stays on one thread: numba's OpenMP layer shares torch's runtime,
+    and restoring numba's own (larger) count used to raise torch's."""
+    kp, cov, nrm = _far_cloud(20)
+    emb = GeometricEmbedding(16, sin_dim=16)
+    saved = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        with torch.no_grad():
+            emb(kp, cov, nrm)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(saved)
+
+
 def test_more_triplet_neighbours_than_the_kernel_takes() -> None:
     """angle_k above the kernel's slots runs the torch operators; the kernel itself refuses."""
     kp, cov, nrm = _far_cloud(12)
