@@ -7,8 +7,9 @@
 # positives lie a median 2.1 m apart and whose training lowered the held-out inlier ratio from
 # 7.4 % to 2.8 % over 1,750 steps; see docs/model.md). The transformation loss stays out of this
 # schedule (warm-up 20,000 steps): with 0-7 % held-out SVD recall its matches are mostly wrong.
-# The shipped weights (session 7) are step 2,000 of runs/cpu-r06, which began from the earlier
-# shipped file (step 250 of runs/cpu-default; in git history before session 7).
+# The shipped weights (session 11) are step 1,000 of runs/cpu-r06c, which began from the file
+# shipped in sessions 7-10 (step 2,000 of runs/cpu-r06, itself begun from step 250 of
+# runs/cpu-default; both in git history); see docs/model.md.
 train:
   model:
     voxel: 0.3
