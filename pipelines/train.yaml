@@ -6,7 +6,9 @@
 # Positives: keypoint patches of radius 0.6 m (session 6; was 2.4 m, the keypoint spacing, whose
 # positives lie a median 2.1 m apart and whose training lowered the held-out inlier ratio from
 # 7.4 % to 2.8 % over 1,750 steps; see docs/model.md). The transformation loss stays out of this
-# schedule (warm-up 20,000 steps): with 0-7 % held-out SVD recall its matches are mostly wrong.
+# schedule (warm-up 20,000 steps): with 0-7 % held-out SVD recall its matches were mostly wrong,
+# and in session 11, from the sessions 7-10 weights, 1,000 steps with it (weight 1.0) validated
+# worse than 1,000 without (docs/model.md).
 # The shipped weights (session 11) are step 1,000 of runs/cpu-r06c, which began from the file
 # shipped in sessions 7-10 (step 2,000 of runs/cpu-r06, itself begun from step 250 of
 # runs/cpu-default; both in git history); see docs/model.md.
