@@ -7,6 +7,7 @@ was trained on and its validation figures).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from importlib.resources import files
 from pathlib import Path
 from typing import Any, Literal
@@ -55,10 +56,40 @@ def load_weights(path: Path, device: str = "cpu") -> tuple[GmldNet, dict[str, An
     return model.to(device).eval(), dict(state.get("card", {}))
 
 
-def export_weights(checkpoint: Path, out: Path, card: dict[str, Any]) -> None:
-    """A training checkpoint -> a small weights file (no optimiser state), with its card."""
-    state = torch.load(checkpoint, map_location="cpu", weights_only=False)
-    torch.save({"model": state["model"], "model_config": state["model_config"], "card": card}, out)
+def average_checkpoints(checkpoints: Sequence[Path]) -> dict[str, Any]:
+    """The uniform average of the model weights of training checkpoints of one configuration.
+
+    Returns ``{"model": state dict, "model_config": ...}``; one checkpoint gives its own weights.
+    The model has no batch statistics (group and layer norms only), so an average of weights
+    along one training run is a usable model as it stands.
+    """
+    if not checkpoints:
+        raise ValueError("no checkpoints to average")
+    total: dict[str, torch.Tensor] = {}
+    config: Any = None
+    for path in checkpoints:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+        if config is None:
+            config = state["model_config"]
+            total = {k: v.detach().clone().double() for k, v in state["model"].items()}
+            dtypes = {k: v.dtype for k, v in state["model"].items()}
+            continue
+        if state["model_config"] != config:
+            raise ConfigError(f"{path}: a checkpoint of another model configuration")
+        if state["model"].keys() != total.keys():
+            raise ConfigError(f"{path}: other parameters than {checkpoints[0]}")
+        for k, v in state["model"].items():
+            total[k] += v.double()
+    model = {k: (v / len(checkpoints)).to(dtypes[k]) for k, v in total.items()}
+    return {"model": model, "model_config": config}
+
+
+def export_weights(checkpoints: Sequence[Path], out: Path, card: dict[str, Any]) -> None:
+    """Training checkpoints -> a small weights file (no optimiser state), with its card.
+
+    Several checkpoints are averaged (:func:`average_checkpoints`).
+    """
+    torch.save(average_checkpoints(checkpoints) | {"card": card}, out)
 
 
 class GmldDescriber:
