@@ -640,7 +640,7 @@ def report() -> str:
         "- Without keypoints, without the plane embedding: the same merge of the demo's logs "
         "with weights trained like the step-250 file shipped until session 7 (250 steps, "
         "2.4 m patches) but with the switch off. The shipped column is the shipped file "
-        "(since session 11: 3,000 steps further on), so it does not isolate the modules (see the "
+        "(since session 12: 5,000 steps further on), so it does not isolate the modules (see the "
         "ablation bullet "
         "above for the like-for-like figures):",
         "",
