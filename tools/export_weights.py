@@ -17,7 +17,6 @@ import argparse
 import json
 import os
 import platform
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -27,18 +26,9 @@ import torch
 from gmld_logs.model.config import TrainConfig
 from gmld_logs.model.describer import GmldDescriber, export_weights
 from gmld_logs.model.reference import reference_figures
-from gmld_logs.model.train import Trainer, load_pairs
+from gmld_logs.model.train import validate_weights
 
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def validate(weights: Path, run_config: dict[str, Any]) -> dict[str, float]:
-    """The trainer's validation of a weights file on the run's own validation pairs."""
-    cfg = TrainConfig(**run_config)
-    with tempfile.TemporaryDirectory(prefix="gmld-export-") as tmp:
-        trainer = Trainer(cfg.model_copy(update={"out": Path(tmp), "init_from": weights}))
-        val = load_pairs(cfg.val_data, evaluation=True, max_distance=5.0, min_overlap=0.0)
-        return trainer.validate(val, cfg.val_pairs)
 
 
 def main() -> None:
@@ -66,7 +56,7 @@ def main() -> None:
     if len(checkpoints) > 1:
         card["averaged_steps"] = sorted(steps)
         export_weights(checkpoints, tmp, card)
-        card["last_validation"] = validate(tmp, run_config) | {"step": step}
+        card["last_validation"] = validate_weights(tmp, TrainConfig(**run_config)) | {"step": step}
     else:
         val = metrics.filter((pl.col("split") == "val") & (pl.col("step") == step))
         last_val = {r["metric"]: r["value"] for r in val.iter_rows(named=True)}

@@ -10,12 +10,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import tempfile
 from pathlib import Path
 
 from gmld_logs.config import load_stage_config
 from gmld_logs.model.config import TrainConfig
-from gmld_logs.model.train import Trainer, load_pairs
+from gmld_logs.model.train import validate_weights
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -26,10 +25,7 @@ def main() -> None:
     parser.add_argument("--config", type=Path, default=ROOT / "pipelines" / "train.yaml")
     args = parser.parse_args()
     cfg = load_stage_config(args.config, "train", TrainConfig, {})
-    with tempfile.TemporaryDirectory(prefix="gmld-validate-") as tmp:
-        trainer = Trainer(cfg.model_copy(update={"out": Path(tmp), "init_from": args.weights}))
-        val = load_pairs(cfg.val_data, evaluation=True, max_distance=5.0, min_overlap=0.0)
-        print(json.dumps({"weights": str(args.weights)} | trainer.validate(val, cfg.val_pairs)))
+    print(json.dumps({"weights": str(args.weights)} | validate_weights(args.weights, cfg)))
 
 
 if __name__ == "__main__":

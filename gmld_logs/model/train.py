@@ -11,6 +11,7 @@ after each checkpoint.
 from __future__ import annotations
 
 import json
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -310,3 +311,13 @@ class Trainer:
                 self.save()
             if progress is not None:
                 progress(self.step, end, values)
+
+
+def validate_weights(weights: Path, cfg: TrainConfig) -> dict[str, float]:
+    """The trainer's own validation of a weights file on ``cfg``'s validation pairs (its
+    ``val_data`` and ``val_pairs``, sampled with its seed), so exported files compare with a
+    run's logged figures."""
+    with tempfile.TemporaryDirectory(prefix="gmld-validate-") as tmp:
+        trainer = Trainer(cfg.model_copy(update={"out": Path(tmp), "init_from": weights}))
+        val = load_pairs(cfg.val_data, evaluation=True, max_distance=5.0, min_overlap=0.0)
+        return trainer.validate(val, cfg.val_pairs)
