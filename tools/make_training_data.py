@@ -1,8 +1,10 @@
 """Make the simulated training and validation data: simulate, then ingest, per (world, seed).
 
 Usage: .venv/bin/python tools/make_training_data.py --out data/train [--split train|val]
-Each entry lands in OUT/<world>-<seed>/{sim,work}: the logs with their ground truth, and the
-ingested tables that `gmld train` reads. Validation uses worlds and seeds not trained on.
+       [--sensor hdl64|os0_128|os1_64|vlp16]
+Each entry lands in OUT/<world>-<seed>/{sim,work} (OUT/<world>-<seed>-<sensor> for a sensor other
+than the HDL-64E): the logs with their ground truth, and the ingested tables that `gmld train`
+reads. Validation uses worlds and seeds not trained on.
 """
 
 from __future__ import annotations
@@ -12,12 +14,15 @@ import time
 from pathlib import Path
 
 from gmld_logs.ingest.session import ingest_log
+from gmld_logs.sim.sensors import SENSORS
 from gmld_logs.sim.simulate import SimulateOptions, simulate
 
 SPLITS = {
     "train": [("urban", 1), ("urban", 2), ("suburban", 3), ("forest", 4), ("urban", 5)],
     "val": [("urban", 101), ("suburban", 102)],
     "tiny": [("urban", 201)],
+    # Wide-field training worlds (session 13, with --sensor os0_128): new seeds, one per world kind.
+    "train-wide": [("urban", 11), ("suburban", 12), ("forest", 13)],
 }
 
 
@@ -29,9 +34,11 @@ def main() -> None:
     parser.add_argument("--sessions", type=int, default=2)
     parser.add_argument("--max-keyframes", type=int, default=None)
     parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64")
     args = parser.parse_args()
+    suffix = "" if args.sensor == "hdl64" else f"-{args.sensor}"
     for world, seed in SPLITS[args.split]:
-        root = args.out / f"{world}-{seed}"
+        root = args.out / f"{world}-{seed}{suffix}"
         if (root / "work" / "sessions").is_dir():
             print(f"{root}: done already")
             continue
@@ -42,6 +49,7 @@ def main() -> None:
             trajectory="procedural",  # type: ignore[arg-type]
             procedural_length_m=args.length,
             sessions=args.sessions,
+            sensor=args.sensor,
             voxel_m=0.3,
             max_keyframes=args.max_keyframes,
             workers=args.workers,

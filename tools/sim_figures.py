@@ -56,13 +56,14 @@ def ground_share(points: np.ndarray) -> float:
 
 
 def stats(clouds: list[np.ndarray]) -> dict[str, float]:
-    """Points per scan, range histogram shares, ground share (means over the scans)."""
+    """Points per scan, range histogram shares, ground share, share of points above the sensor."""
     ranges = np.concatenate([np.linalg.norm(c, axis=1) for c in clouds])
     hist = np.histogram(ranges, BINS)[0] / len(ranges)
     out = {
         "points": float(np.mean([len(c) for c in clouds])),
         "ground": float(np.mean([ground_share(c) for c in clouds])),
         "median range": float(np.median(ranges)),
+        "above horizon": float(np.mean(np.concatenate([c[:, 2] > 0 for c in clouds]))),
     }
     out.update({f"{a}-{b} m": float(h) for a, b, h in zip(BINS[:-1], BINS[1:], hist, strict=True)})
     return out
@@ -106,12 +107,14 @@ def main() -> None:
     fig.tight_layout()
     fig.savefig(ROOT / "docs" / "img" / "sim_topview.png", dpi=110)
 
-    # simulated HDL-64E scans along session 0, in the sensor frame
-    sensor = SENSORS["hdl64"]
+    # simulated HDL-64E and wide-field OS0-128 scans along session 0, in the sensor frame
     traj = resample_by_distance(plans[0].trajectory, 20.0)
     T = on_ground(world, traj.T_world_base) @ sensor_extrinsic(options.sensor_height_m)
-    sim = [scan(world, T[k], sensor, np.random.default_rng(k)).xyz for k in range(0, 40, 2)]
-    sim_vox = [voxel_downsample(c, 0.15)[0] for c in sim]
+    sims = {
+        name: [scan(world, T[k], SENSORS[name], np.random.default_rng(k)).xyz for k in range(0, 40, 2)]
+        for name in ("hdl64", "os0_128")
+    }
+    sim = sims["hdl64"]
 
     work = Path("/tmp/gmld-sim-figures")
     ingest_log(args.data / "balm_realworld" / "session_a.mcap", work)
@@ -143,11 +146,13 @@ def main() -> None:
     fig.tight_layout()
     fig.savefig(ROOT / "docs" / "img" / "scan_compare.png", dpi=110)
 
-    rows = {
-        "simulated HDL-64E, raw": stats(sim),
-        "simulated HDL-64E, 0.15 m voxels": stats(sim_vox),
-        "real BALM keyframes (0.15 m voxels)": stats(real),
-    }
+    rows = {}
+    for name, label in (("hdl64", "HDL-64E"), ("os0_128", "OS0-128 (90 deg field)")):
+        rows[f"simulated {label}, raw"] = stats(sims[name])
+        rows[f"simulated {label}, 0.15 m voxels"] = stats(
+            [voxel_downsample(c, 0.15)[0] for c in sims[name]]
+        )
+    rows["real BALM keyframes (0.15 m voxels)"] = stats(real)
     keys = list(next(iter(rows.values())))
     print("| scans | " + " | ".join(keys) + " |")
     print("|---|" + "---|" * len(keys))

@@ -20,7 +20,7 @@ def simulate(
         str, typer.Option(help="kitti00, procedural, or a TUM/KITTI pose file.")
     ] = "kitti00",
     sessions: Annotated[int, typer.Option(help="Number of overlapping sessions.")] = 4,
-    sensor: Annotated[str, typer.Option(help="hdl64, os1_64 or vlp16.")] = "hdl64",
+    sensor: Annotated[str, typer.Option(help="hdl64, os0_128, os1_64 or vlp16.")] = "hdl64",
     fmt: Annotated[
         str, typer.Option("--format", help="mcap, ros2-sqlite3, ros2-mcap or ros1.")
     ] = "mcap",

@@ -13,7 +13,7 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SENSORS", "LidarSensor", "hdl64", "os1_64", "ray_directions", "vlp16"]
+__all__ = ["SENSORS", "LidarSensor", "hdl64", "os0_128", "os1_64", "ray_directions", "vlp16"]
 
 
 @dataclass(frozen=True)
@@ -74,6 +74,18 @@ os1_64 = LidarSensor(
     dropout=0.02,
 )
 
+# Wide vertical field of view (90 deg, an OS0-128 class sensor): sees walls and canopies up close,
+# as a hand-held or walking-robot scanner in a courtyard does (the real BALM scans span +-46 deg).
+os0_128 = LidarSensor(
+    name="os0_128",
+    elevations_deg=_linspace(45.0, -45.0, 128),
+    columns=1024,
+    min_range=0.3,
+    max_range=75.0,
+    range_sigma=0.03,
+    dropout=0.02,
+)
+
 vlp16 = LidarSensor(
     name="vlp16",
     elevations_deg=_linspace(15.0, -15.0, 16),
@@ -84,7 +96,12 @@ vlp16 = LidarSensor(
     dropout=0.01,
 )
 
-SENSORS: dict[str, LidarSensor] = {"hdl64": hdl64, "os1_64": os1_64, "vlp16": vlp16}
+SENSORS: dict[str, LidarSensor] = {
+    "hdl64": hdl64,
+    "os0_128": os0_128,
+    "os1_64": os1_64,
+    "vlp16": vlp16,
+}
 
 
 @lru_cache(maxsize=16)

@@ -60,7 +60,7 @@ class SimulateOptions(BaseModel):
     aliasing: bool = Field(False, description="Repeated identical blocks along the roads.")
     trajectory: str = Field("kitti00", description="kitti00, procedural, or a TUM/KITTI file.")
     sessions: int = Field(4, ge=1)
-    sensor: Literal["hdl64", "os1_64", "vlp16"] = "hdl64"
+    sensor: Literal["hdl64", "os0_128", "os1_64", "vlp16"] = "hdl64"
     format: Literal["mcap", "ros2-sqlite3", "ros2-mcap", "ros1"] = "mcap"
     seed: int = 0
     keyframe_spacing_m: float = Field(2.0, gt=0, description="Distance between keyframes.")

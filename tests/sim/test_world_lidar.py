@@ -12,7 +12,15 @@ import open3d as o3d
 import pytest
 
 from gmld_logs.sim.lidar import scan
-from gmld_logs.sim.sensors import SENSORS, LidarSensor, hdl64, os1_64, ray_directions, vlp16
+from gmld_logs.sim.sensors import (
+    SENSORS,
+    LidarSensor,
+    hdl64,
+    os0_128,
+    os1_64,
+    ray_directions,
+    vlp16,
+)
 from gmld_logs.sim.world import ALIAS_PERIOD, LABELS, WORLD_KINDS, World, build_world
 
 SQUARE = np.array([[0.0, 0.0], [120.0, 0.0], [120.0, 100.0], [0.0, 100.0], [0.0, 0.0]])
@@ -205,6 +213,7 @@ def test_urban_facades_are_not_flat() -> None:
     [
         (hdl64, 64, 2.0, -24.9, 2083),
         (os1_64, 64, 16.6, -16.6, 1024),
+        (os0_128, 128, 45.0, -45.0, 1024),
         (vlp16, 16, 15.0, -15.0, 1800),
     ],
 )
