@@ -111,7 +111,9 @@ def main() -> None:
     traj = resample_by_distance(plans[0].trajectory, 20.0)
     T = on_ground(world, traj.T_world_base) @ sensor_extrinsic(options.sensor_height_m)
     sims = {
-        name: [scan(world, T[k], SENSORS[name], np.random.default_rng(k)).xyz for k in range(0, 40, 2)]
+        name: [
+            scan(world, T[k], SENSORS[name], np.random.default_rng(k)).xyz for k in range(0, 40, 2)
+        ]
         for name in ("hdl64", "os0_128")
     }
     sim = sims["hdl64"]
