@@ -53,6 +53,12 @@ class TrainConfig(BaseModel):
     pair_min_overlap: float = Field(0.3, ge=0, le=1)
     crop_radius: float | None = Field(40.0, description="Train on points within this radius.")
     max_points: int | None = Field(12000, description="... and at most this many (random).")
+    crop_radius_min: float | None = Field(
+        None,
+        gt=0,
+        description="Draw each pair's crop radius from [crop_radius_min, crop_radius] "
+        "(short-range scenes; never below 1.5 x the sensors' distance); None: always crop_radius.",
+    )
     augment: bool = True
     positive_radius: float = Field(0.6, gt=0, description="Keypoint patch radius r (m).")
     overlap_threshold: float = Field(0.3, gt=0, description="Patch points this close overlap.")

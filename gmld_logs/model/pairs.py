@@ -264,8 +264,11 @@ class PairDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, tor
 
     ``clouds`` are sensor-frame points, ``pairs`` a ``mine_pairs`` table (a = i, b = j,
     ``T_b_a = T_j_i``). Clouds are cropped around the sensor origin (``crop_radius``,
-    ``max_points``) before augmentation; ``augment`` applies a random rigid motion, point drop and
-    jitter to each cloud and composes the motions into ``T_b_a``. Item k of epoch e is
+    ``max_points``) before augmentation; with ``crop_radius_min`` each pair's radius is drawn
+    uniformly from ``[crop_radius_min, crop_radius]`` (short-range scenes), but never below 1.5 x
+    the distance between the two sensors, so the crops still overlap; ``augment`` applies a
+    random rigid motion, point drop and jitter to each cloud and composes the motions into
+    ``T_b_a``. Item k of epoch e is
     deterministic: its generator is seeded with ``(seed, e, k)`` (``set_epoch``).
     """
 
@@ -278,6 +281,7 @@ class PairDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, tor
         seed: int = 0,
         crop_radius: float | None = None,
         max_points: int | None = None,
+        crop_radius_min: float | None = None,
         drop: float = 0.1,
         jitter_sigma: float = 0.01,
     ) -> None:
@@ -288,7 +292,10 @@ class PairDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, tor
         self.augment = augment
         self.seed = seed
         self.epoch = 0
+        if crop_radius_min is not None and (crop_radius is None or crop_radius_min > crop_radius):
+            raise ValueError(f"crop_radius_min {crop_radius_min} needs crop_radius >= it")
         self.crop_radius = crop_radius
+        self.crop_radius_min = crop_radius_min
         self.max_points = max_points
         self.drop = drop
         self.jitter_sigma = jitter_sigma
@@ -304,9 +311,13 @@ class PairDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, tor
         if not 0 <= k < len(self):
             raise IndexError(f"pair {k} out of range (0..{len(self) - 1})")
         rng = np.random.default_rng([self.seed, self.epoch, k])
-        a = crop_cloud(self.clouds[self.i[k]], rng, self.crop_radius, self.max_points)
-        b = crop_cloud(self.clouds[self.j[k]], rng, self.crop_radius, self.max_points)
         T = self.T[k]
+        radius = self.crop_radius
+        if self.crop_radius_min is not None and radius is not None:
+            drawn = rng.uniform(self.crop_radius_min, radius)
+            radius = min(radius, max(drawn, 1.5 * float(np.linalg.norm(T[:3, 3]))))
+        a = crop_cloud(self.clouds[self.i[k]], rng, radius, self.max_points)
+        b = crop_cloud(self.clouds[self.j[k]], rng, radius, self.max_points)
         if self.augment:
             a, b, T = augment_pair(a, b, T, rng, drop=self.drop, jitter_sigma=self.jitter_sigma)
         return (

@@ -301,6 +301,7 @@ class Trainer:
             seed=cfg.seed,
             crop_radius=cfg.crop_radius,
             max_points=cfg.max_points,
+            crop_radius_min=cfg.crop_radius_min,
         )
         end = cfg.steps if steps is None else min(cfg.steps, self.step + steps)
         while self.step < end:

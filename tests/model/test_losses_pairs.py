@@ -425,6 +425,23 @@ def test_pair_dataset_crops_and_augments() -> None:
         aug[len(aug)]
 
 
+def test_pair_dataset_random_crop_radius() -> None:
+    T, clouds = _straight_world(3, 2.0)
+    pairs = mine_pairs(T, ["s"] * 3, max_distance=3.0, clouds=clouds)
+    data = PairDataset(clouds, pairs, crop_radius=8.0, crop_radius_min=1.0)
+    radii = []
+    for epoch in range(40):
+        data.set_epoch(epoch)
+        a, b, _ = data[0]
+        radii.append(max(float(a.norm(dim=1).max()), float(b.norm(dim=1).max())))
+    # drawn in [1, 8] but never below 1.5 x the 2 m between the sensors of pair 0
+    assert 2.9 < min(radii) < 4.5 and 6.5 < max(radii) <= 8.0 + 1e-5
+    fixed = PairDataset(clouds, pairs, crop_radius=5.0)
+    assert float(fixed[0][0].norm(dim=1).max()) <= 5.0 + 1e-5
+    with pytest.raises(ValueError, match="crop_radius_min"):
+        PairDataset(clouds, pairs, crop_radius=5.0, crop_radius_min=6.0)
+
+
 def test_load_keyframes_and_ground_truth_roundtrip(tmp_path: Path) -> None:
     T, clouds = _straight_world(4, 2.0)
     stamps = np.arange(4, dtype=np.int64) * 100_000_000 + 1_000
