@@ -203,8 +203,8 @@ def _embed(
                 dot = dx * bx + dy * by + dz * bz
                 u = _angle(np.sqrt(cx * cx + cy * cy + cz * cz), dot, coef) * angle_inv_step
                 r0 = min(max(np.int64(u), 0), a_last)
-                fr = u - np.float32(r0)
-                a_row[x, j], a_w[x, 0, j], a_w[x, 1, j] = r0, one - fr, fr
+                fr = u - np.float32(r0)  # type: ignore[arg-type]
+                a_row[x, j], a_w[x, 0, j], a_w[x, 1, j] = r0, one - fr, fr  # type: ignore[assignment]
         for x in range(ka, MAX_NEIGHBORS):
             a_row[x], a_w[x] = a_row[0], a_w[0]
         c0, c1, c2 = cov6[i, 0], cov6[i, 1], cov6[i, 2]
@@ -230,7 +230,7 @@ def _embed(
                     r = normal_angles[i, j]
                 u = r * inv
                 r0 = min(max(np.int64(u), 0), last)
-                fr = u - np.float32(r0)
+                fr = u - np.float32(r0)  # type: ignore[arg-type]
                 p_row[t, j] = r0 + offsets[t]
                 if bounded[t] == 0 and fr > one:  # past the table (u > rows - 1): exact, later
                     tail_j[tails], tail_t[tails], tail_r[tails] = j, t, r
