@@ -23,6 +23,9 @@ SPLITS = {
     "tiny": [("urban", 201)],
     # Wide-field training worlds (session 13, with --sensor os0_128): new seeds, one per world kind.
     "train-wide": [("urban", 11), ("suburban", 12), ("forest", 13)],
+    # Short-range campus worlds (session 13): training and held-out validation.
+    "train-campus": [("campus", 21), ("campus", 22)],
+    "val-campus": [("campus", 121)],
 }
 
 

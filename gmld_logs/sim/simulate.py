@@ -56,7 +56,7 @@ class SimulateOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    world: Literal["urban", "suburban", "forest"] = "urban"
+    world: Literal["urban", "suburban", "forest", "campus"] = "urban"
     aliasing: bool = Field(False, description="Repeated identical blocks along the roads.")
     trajectory: str = Field("kitti00", description="kitti00, procedural, or a TUM/KITTI file.")
     sessions: int = Field(4, ge=1)
@@ -107,10 +107,24 @@ def kitti00_path() -> Path:
     )
 
 
+# Procedural street grids per world kind where they differ from the default (100 m blocks at
+# 8-12 m/s): the campus is walked along paths between small blocks.
+_PROCEDURAL_LAYOUT: dict[str, dict[str, Any]] = {
+    "campus": {
+        "size": 200.0,
+        "block_m": 40.0,
+        "corner_m": 6.0,
+        "min_turn_radius_m": 4.0,
+        "speed_range_mps": (1.0, 1.8),
+    },
+}
+
+
 def source_trajectory(options: SimulateOptions) -> Trajectory:
     """The drive that the sessions are cut from."""
     if options.trajectory == "procedural":
-        return procedural_road_network(options.seed, length=options.procedural_length_m)
+        layout = _PROCEDURAL_LAYOUT.get(options.world, {})
+        return procedural_road_network(options.seed, length=options.procedural_length_m, **layout)
     if options.trajectory == "kitti00":
         path = kitti00_path()
         times = path.with_name("KITTI_00_gt_times.txt")

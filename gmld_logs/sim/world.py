@@ -37,7 +37,7 @@ F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
 I64 = NDArray[np.int64]
 
-WORLD_KINDS = ("urban", "suburban", "forest")
+WORLD_KINDS = ("urban", "suburban", "forest", "campus")
 GROUND_RES = 3.0
 ALIAS_PERIOD = 48.0
 LABELS: dict[str, int] = {
@@ -154,6 +154,9 @@ _SPECS = {
     "urban": _Spec(half_width=5.0, base_amp=1.5, bump_amp=0.15, noise_amp=0.05),
     "suburban": _Spec(half_width=4.0, base_amp=2.5, bump_amp=0.3, noise_amp=0.08),
     "forest": _Spec(half_width=3.0, base_amp=4.0, bump_amp=0.6, noise_amp=0.2),
+    # Narrow paths between buildings and trees a few metres away: short-range scenes, as in a
+    # courtyard walked with a hand-held scanner.
+    "campus": _Spec(half_width=2.0, base_amp=1.0, bump_amp=0.1, noise_amp=0.04),
 }
 
 
@@ -549,21 +552,41 @@ def _massing_rows(W: float, D: float, H: float, floors: int, u: F64) -> list[F64
     return rows
 
 
-def _urban_buildings(ctx: _Ctx) -> None:
-    """Terraced blocks with varied footprints, heights, set-backs and facade detail."""
+def _urban_buildings(
+    ctx: _Ctx,
+    salt: int = 11,
+    setback: tuple[float, float] = (6.5, 2.5),
+    depth: float = 16.0,
+    clear: float = 5.5,
+    floors_min: int = 3,
+    spacing: float = 16.0,
+    width: tuple[float, float] = (9.5, 5.5),
+    length: tuple[float, float] = (10.0, 12.0),
+    snap: bool = False,
+) -> None:
+    """Terraced blocks with varied footprints, heights, set-backs and facade detail.
+
+    Fronts lie ``setback[0] + setback[1] * u`` beyond the road edge, within ``depth`` of it;
+    no corner comes closer than ``clear`` to any road edge. Sites every ``spacing`` metres,
+    footprints ``width`` and ``length`` (deep) as (least, spread); ``snap`` moves the sites of
+    the row nearest the road out onto the set-back line (a continuous frontage)."""
     hw = ctx.spec.half_width
-    xy, u = ctx.lattice(16.0, 11, 16, jitter=0.5)
-    W, D = 9.5 + 5.5 * u[:, 0], 10.0 + 12.0 * u[:, 1]
-    floors = 3 + np.floor(5.0 * u[:, 2]).astype(np.int64)
+    xy, u = ctx.lattice(spacing, salt, 16, jitter=0.5)
+    W, D = width[0] + width[1] * u[:, 0], length[0] + length[1] * u[:, 1]
+    floors = floors_min + np.floor(5.0 * u[:, 2]).astype(np.int64)
     H = floors * _FLOOR_H + 0.6 + 0.4
     dist, normal = _frame_sites(ctx, xy)
     front = dist - D / 2
-    setback = hw + 6.5 + 2.5 * u[:, 3]
+    back = hw + setback[0] + setback[1] * u[:, 3]
+    if snap:  # the row of sites just short of the set-back moves out onto it
+        shift = np.where((front < back) & (front >= back - spacing), back - front, 0.0)
+        xy = xy + normal * shift[:, None]
+        front = front + shift
     yaw = _facing_yaw(normal)
     x_ext = (-W / 2 - 0.3, W / 2 + 0.3)
     y_ext = (-D / 2 - 1.25, D / 2 + 0.95 * D)
     corners = _footprint_corners(xy, yaw, x_ext, y_ext)
-    keep = (front >= setback) & (front < setback + 16.0) & _keep_clear(ctx, corners, hw + 5.5)
+    keep = (front >= back) & (front < back + depth) & _keep_clear(ctx, corners, hw + clear)
     for i in np.flatnonzero(keep):
         ui = u[i, 4:]
         base = float(ctx.z(corners[i]).min()) - 0.4
@@ -861,7 +884,37 @@ def _build_forest(ctx: _Ctx) -> None:
     _logs(ctx, 24.0, 0.4, 55)
 
 
-_BUILDERS = {"urban": _build_urban, "suburban": _build_suburban, "forest": _build_forest}
+def _build_campus(ctx: _Ctx) -> None:
+    hw = ctx.spec.half_width
+    _urban_buildings(
+        ctx,
+        salt=61,
+        setback=(2.0, 1.5),
+        depth=60.0,
+        clear=1.8,
+        floors_min=2,
+        spacing=10.0,
+        width=(7.0, 5.0),
+        length=(6.0, 5.0),
+        snap=True,
+    )
+    xy, u, _, _ = ctx.band(9.0, 62, 19, (hw + 1.6, hw + 2.6))
+    sel = u[:, 18] < 0.7
+    _add_trees(ctx, xy[sel], u[sel], u[sel, 17] < 0.2, 0.9)
+    xy, u = _lattice_in_band(ctx, 6.0, 63, 16, 0.35, (hw + 0.8, hw + 2.5))
+    _blobs(ctx, xy, u, (0.4, 0.9), "hedge", 0.3)
+    _lamps(ctx, 18.0, hw + 0.6, 64)
+    _signs(ctx, 40.0, hw + 0.5, 65)
+    _linear(ctx, 16.0, hw + 1.6, 0.4, 66, "wall")
+    _linear(ctx, 20.0, hw + 2.4, 0.3, 67, "fence")
+
+
+_BUILDERS = {
+    "urban": _build_urban,
+    "suburban": _build_suburban,
+    "forest": _build_forest,
+    "campus": _build_campus,
+}
 
 
 # --------------------------------------------------------------------------- ground

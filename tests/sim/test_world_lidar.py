@@ -181,15 +181,36 @@ def test_aliasing_world_repeats_along_the_road(kind: str) -> None:
 
 
 def test_world_kinds_have_their_objects() -> None:
-    urban, suburban, forest = (world(k).counts for k in WORLD_KINDS)
+    urban, suburban, forest, campus = (world(k).counts for k in WORLD_KINDS)
     for key in ("buildings", "trees", "poles", "cars", "walls", "fences", "signs"):
         assert urban.get(key, 0) > 0, key
     for key in ("houses", "trees", "hedges", "cars"):
         assert suburban.get(key, 0) > 0, key
+    for key in ("buildings", "trees", "bushes", "poles", "walls", "fences"):
+        assert campus.get(key, 0) > 0, key
+    assert "cars" not in campus
     assert forest["trees"] > 5 * forest.get("huts", 0) and forest["trees"] > urban["trees"]
     assert 10_000 < len(world().triangles) < 400_000
     with pytest.raises(ValueError, match="unknown world kind"):
         build_world("moon", [SQUARE], 0)
+
+
+def _free_range(w: World) -> np.ndarray:
+    """Horizontal distance to the first surface, from 1.73 m above the road centre of SQUARE."""
+    t = np.linspace(0.05, 0.95, 12)[:, None]
+    centre = np.vstack([a + t * (b - a) for a, b in itertools.pairwise(SQUARE)])
+    az = np.linspace(0.0, 2.0 * np.pi, 90, endpoint=False)
+    rays = np.zeros((len(centre), len(az), 6), np.float32)
+    rays[..., :2] = centre[:, None, :]
+    rays[..., 2] = (w.ground_height(centre) + 1.73)[:, None]
+    rays[..., 3], rays[..., 4] = np.cos(az), np.sin(az)
+    hit = w.scene.cast_rays(o3d.core.Tensor.from_numpy(rays.reshape(-1, 6)))
+    return np.minimum(hit["t_hit"].numpy(), 200.0)
+
+
+def test_campus_is_a_short_range_world() -> None:
+    campus, urban = np.median(_free_range(world("campus"))), np.median(_free_range(world()))
+    assert campus < 20.0 and campus < 0.7 * urban
 
 
 def test_urban_facades_are_not_flat() -> None:
