@@ -44,7 +44,7 @@ def train(
         def report(step: int, end: int, values: dict[str, float]) -> None:
             bar.update(task, completed=step, loss=f"loss {values['total']:.3f}")
 
-        trainer.run(steps, report)
+        trainer.run(steps, report, announce=bar.console.print)
     return 0
 
 

@@ -72,7 +72,12 @@ def _roots(paths: list[Path]) -> list[Path]:
 
 
 def _pairs_of_root(
-    root: Path, *, evaluation: bool, max_distance: float, min_overlap: float
+    root: Path,
+    *,
+    evaluation: bool,
+    max_distance: float,
+    min_overlap: float,
+    announce: Callable[[str], None] | None = None,
 ) -> tuple[list[np.ndarray], pl.DataFrame]:
     """Clouds and pairs of one data root; the pairs are cached beside the data."""
     kind = "eval-5m-gap30" if evaluation else f"train-{max_distance}m-{min_overlap}"
@@ -83,6 +88,8 @@ def _pairs_of_root(
         return clouds, pl.read_parquet(cache)
     T = transforms_of(keyframes["T_world_sensor"])
     sessions = keyframes["session"].to_numpy()
+    if announce is not None:
+        announce(f"{root}: mining pairs of {len(T)} keyframes (once; cached in {cache.name})")
     if evaluation:  # all pairs within 5 m, revisits only inside a session (30 keyframes apart)
         pairs = mine_pairs(T, sessions, max_distance=5.0, clouds=None, min_index_gap=30)
     else:
@@ -96,14 +103,26 @@ def _pairs_of_root(
 
 
 def load_pairs(
-    paths: list[Path], *, evaluation: bool, max_distance: float, min_overlap: float
+    paths: list[Path],
+    *,
+    evaluation: bool,
+    max_distance: float,
+    min_overlap: float,
+    announce: Callable[[str], None] | None = None,
 ) -> PairSet:
-    """Pairs of every data root: training pairs (by overlap) or evaluation pairs (within 5 m)."""
+    """Pairs of every data root: training pairs (by overlap) or evaluation pairs (within 5 m).
+
+    ``announce`` is told before a root's pairs are mined (slow the first time: minutes per
+    thousand keyframes); later loads read them from the root's cache."""
     clouds: list[np.ndarray] = []
     tables = []
     for root in _roots(paths):
         found, pairs = _pairs_of_root(
-            root, evaluation=evaluation, max_distance=max_distance, min_overlap=min_overlap
+            root,
+            evaluation=evaluation,
+            max_distance=max_distance,
+            min_overlap=min_overlap,
+            announce=announce,
         )
         offset = len(clouds)
         clouds += found
@@ -275,14 +294,21 @@ class Trainer:
         self._log("val", values)
         return values
 
-    def run(self, steps: int | None = None, progress: Progress | None = None) -> None:
-        """Train until ``cfg.steps`` (or ``steps`` more), checkpointing as configured."""
+    def run(
+        self,
+        steps: int | None = None,
+        progress: Progress | None = None,
+        announce: Callable[[str], None] | None = None,
+    ) -> None:
+        """Train until ``cfg.steps`` (or ``steps`` more), checkpointing as configured;
+        ``announce`` hears about slow data preparation (see ``load_pairs``)."""
         cfg = self.cfg
         train = load_pairs(
             cfg.train_data,
             evaluation=False,
             max_distance=cfg.pair_max_distance,
             min_overlap=cfg.pair_min_overlap,
+            announce=announce,
         )
         val = (
             load_pairs(
@@ -290,6 +316,7 @@ class Trainer:
                 evaluation=True,
                 max_distance=cfg.pair_max_distance,
                 min_overlap=cfg.pair_min_overlap,
+                announce=announce,
             )
             if cfg.val_data
             else None

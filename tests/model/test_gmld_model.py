@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -161,7 +162,18 @@ def test_validation_reports_recall_and_inlier_ratio(data_root: Path, tmp_path: P
 
     trainer = Trainer(_config(data_root, tmp_path / "val"))
     # the tiny set has no revisits 30 keyframes apart, so its training pairs stand in
-    pairs = load_pairs([data_root], evaluation=False, max_distance=4.0, min_overlap=0.3)
+    fresh = tmp_path / "copy" / data_root.name  # no pair cache yet
+    shutil.copytree(data_root, fresh, ignore=shutil.ignore_patterns("pairs-*.parquet"))
+    heard: list[str] = []
+    pairs = load_pairs(
+        [fresh], evaluation=False, max_distance=4.0, min_overlap=0.3, announce=heard.append
+    )
+    assert len(heard) == 1 and "mining pairs of 12 keyframes" in heard[0]
+    again = load_pairs(
+        [fresh], evaluation=False, max_distance=4.0, min_overlap=0.3, announce=heard.append
+    )
+    # the second load reads the cache and so has nothing slow to announce
+    assert len(heard) == 1 and again.pairs.equals(pairs.pairs)
     values = trainer.validate(pairs, limit=3)
     assert values["pairs"] == 3
     assert 0.0 <= values["recall"] <= 1.0
