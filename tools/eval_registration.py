@@ -1,7 +1,7 @@
 """Registration from descriptors alone (SVD on the s = 256 best correspondences, no GICP).
 
 Usage: .venv/bin/python tools/eval_registration.py [--model PATH] [--sim data/val] [--balm DIR]
-       [--max-pairs 200] [--methods gmld,fpfh]
+       [--max-pairs 200] [--methods gmld,fpfh] [--crop-radius 40] [--noise SIGMA]
 Pairs: all keyframe pairs within 5 m in the ground truth (inter-session, plus intra-session
 revisits at least 30 keyframes apart). Prints recall (RE < 5 deg and TE < 2 m), mean TE and RE
 of the recalled pairs, per data set and method, as a Markdown table. Two estimators per method:
@@ -84,8 +84,21 @@ def _percent(value: float) -> str:
     return "-" if np.isnan(value) else f"{value * 100:.1f} %"
 
 
+def add_noise(clouds: list[np.ndarray], sigma: float, seed: int = 0) -> list[np.ndarray]:
+    """Every point moved by Gaussian noise of ``sigma`` metres per axis (seeded per cloud)."""
+    return [
+        (c + np.random.default_rng([seed, k]).normal(0.0, sigma, c.shape)).astype(np.float32)
+        for k, c in enumerate(clouds)
+    ]
+
+
 def evaluate(
-    keyframes: pl.DataFrame, describer: Describer, max_pairs: int, s: int, seed: int = 0
+    keyframes: pl.DataFrame,
+    describer: Describer,
+    max_pairs: int,
+    s: int,
+    seed: int = 0,
+    noise: float = 0.0,
 ) -> dict[str, dict[str, float]]:
     T = transforms_of(keyframes["T_world_sensor"])
     pairs = mine_pairs(
@@ -94,6 +107,8 @@ def evaluate(
     if pairs.height > max_pairs:
         pairs = pairs.sample(max_pairs, seed=seed)
     clouds = clouds_of(keyframes["points"])
+    if noise > 0:
+        clouds = add_noise(clouds, noise, seed)
     cache: dict[int, object] = {}
     re, te, re_c, te_c, inliers = [], [], [], [], []
     cfg = VerifyConfig(s=s)
@@ -148,6 +163,12 @@ def main() -> None:
         help="Describe points within this radius (m; the describe stage's default); 0: all.",
     )
     parser.add_argument("-s", type=int, default=256)
+    parser.add_argument(
+        "--noise",
+        type=float,
+        default=0.0,
+        help="Add Gaussian noise of this sigma (m, per axis) to every cloud before describing.",
+    )
     args = parser.parse_args()
     gmld = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
     methods: dict[str, Describer] = {"gmld": gmld, "fpfh": FpfhDescriber(gmld)}
@@ -160,7 +181,7 @@ def main() -> None:
     for name, keyframes in data_sets(args.sim, balm):
         for method in args.methods.split(","):
             for estimator, r in evaluate(
-                keyframes, methods[method], args.max_pairs, args.s
+                keyframes, methods[method], args.max_pairs, args.s, noise=args.noise
             ).items():
                 print(
                     f"| {name} | {method} | {estimator} | {r['pairs']} | "
