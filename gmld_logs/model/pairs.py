@@ -268,8 +268,8 @@ class PairDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, tor
     uniformly from ``[crop_radius_min, crop_radius]`` (short-range scenes), but never below 1.5 x
     the distance between the two sensors, so the crops still overlap; ``augment`` applies a
     random rigid motion, point drop and jitter to each cloud and composes the motions into
-    ``T_b_a``. Item k of epoch e is
-    deterministic: its generator is seeded with ``(seed, e, k)`` (``set_epoch``).
+    ``T_b_a``. Item k of epoch e is deterministic: its generator is seeded with ``(seed, e, k)``
+    (``set_epoch``).
     """
 
     def __init__(
