@@ -139,7 +139,7 @@ def cloud_overlap(
     if len(points_i) == 0:
         return 0.0
     pts = np.asarray(points_i, dtype=np.float64) @ T_j_i[:3, :3].T + T_j_i[:3, 3]
-    dist, _ = tree_j.query(pts, k=1, distance_upper_bound=radius)
+    dist, _ = tree_j.query(pts, k=1, distance_upper_bound=radius, workers=-1)
     return float(np.isfinite(dist).mean())
 
 
