@@ -152,6 +152,17 @@ def mahalanobis_sq(
     return quad / det
 
 
+def normal_angles(n_i: torch.Tensor, n_j: torch.Tensor) -> torch.Tensor:
+    """Angles (radians, 0..pi/2) between the lines of unit normals, ``(Ni, Nj)``.
+
+    ``atan2(|n_i x n_j|, |n_i . n_j|)`` equals ``arccos |n_i . n_j|`` but stays well-conditioned
+    for (nearly) parallel normals, where arccos turns one float32 rounding of the dot product
+    into ~0.02 deg; a self-pair is exactly 0 whatever the matrix product's rounding."""
+    dot = (n_i @ n_j.T).abs()
+    cross = torch.linalg.cross(n_i[:, None, :], n_j[None, :, :].expand(len(n_i), -1, -1))
+    return torch.atan2(cross.norm(dim=-1), dot)
+
+
 def _mahalanobis_planes(
     x: torch.Tensor,
     y: torch.Tensor,
@@ -391,8 +402,8 @@ class GeometricEmbedding(nn.Module):
                 cov_i = covariances[start:end]
                 d_m = _mahalanobis_planes(vx, vy, vz, cov_i, covariances, self.reg)
                 _sinusoid_into(sins[..., s : 2 * s], d_m, self.beta_m)
-                cos_n = (normals[start:end] @ normals.T).abs().clamp(max=1.0)
-                _sinusoid_into(sins[..., 2 * s :], torch.rad2deg(torch.arccos(cos_n)), self.beta_n)
+                angle_n = normal_angles(normals[start:end], normals)
+                _sinusoid_into(sins[..., 2 * s :], torch.rad2deg(angle_n), self.beta_n)
             ref = (points[nb_idx[start:end]] - p_i[:, None, :]).transpose(0, 1)  # (ka, c, 3)
             cross = torch.linalg.cross(diff[None], ref[:, :, None, :].expand(-1, -1, n, -1))
             dot = torch.einsum("cnd,kcd->kcn", diff, ref)
@@ -494,8 +505,7 @@ class GeometricEmbedding(nn.Module):
             if self.use_plane:
                 cov_i = covariances[start:end]
                 raw.append(_mahalanobis_planes(dx, dy, dz, cov_i, covariances, self.reg).view(-1))
-                cos_n = (normals[start:end] @ normals.T).abs_().clamp_(max=1.0)
-                raw.append(torch.arccos(cos_n).view(-1))  # radians
+                raw.append(normal_angles(normals[start:end], normals).view(-1))  # radians
             tails = [
                 _lerp_entries(index, weight, 2 * t, r * g.inv_step, g)
                 for t, (r, g) in enumerate(zip(raw, pair_grids, strict=True))
@@ -560,10 +570,8 @@ class GeometricEmbedding(nn.Module):
             freqs=torch.stack([freq for freq, _ in phases]).numpy(),
             phase=phases[0][1].numpy(),
         )
-        if self.use_plane:  # as _lookup_rows computes them
-            angles = torch.arccos((normals @ normals.T).abs_().clamp_(max=1.0))
-        else:
-            angles = points.new_zeros((1, 1))  # unused
+        # as _lookup_rows computes them; unused without the plane terms
+        angles = normal_angles(normals, normals) if self.use_plane else points.new_zeros((1, 1))
         lookup_embedding(
             points.float().numpy(),
             covariances.float().numpy(),

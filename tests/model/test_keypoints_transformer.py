@@ -227,13 +227,7 @@ def test_embedding_shapes_and_ablation() -> None:
     # chunking does not change the result
     whole = GeometricEmbedding(16, chunk_pairs=1 << 20)
     whole.load_state_dict(full.state_dict())
-    diff = (whole(kp, cov, nrm) - e).abs().amax(-1).detach()
-    # Self-pairs (i = j) are ill-conditioned: their normal angle is arccos(|n . n|) at 1, and
-    # n . n comes from matrix products of different shapes in the two paths, so one float32
-    # rounding moves the angle by ~0.02 deg (seen on session 13's machine: 3e-4 on one diagonal
-    # entry). Every other pair must agree to float32 accuracy.
-    assert float(diff.diagonal().max()) < 2e-3
-    assert float(diff.fill_diagonal_(0.0).max()) < 1e-5
+    assert torch.allclose(whole(kp, cov, nrm), e, atol=1e-5)
     no_plane = GeometricEmbedding(16, use_plane=False)
     assert {n for n, _ in full.named_parameters()} - {
         n for n, _ in no_plane.named_parameters()
