@@ -26,6 +26,9 @@ SPLITS = {
     # Short-range campus worlds (session 13): training and held-out validation.
     "train-campus": [("campus", 21), ("campus", 22)],
     "val-campus": [("campus", 121)],
+    # Campus worlds with covered walkways (session 14): ceilings overhead, as in BALM.
+    "train-arcade": [("arcade", 31), ("arcade", 32)],
+    "val-arcade": [("arcade", 131)],
 }
 
 

@@ -14,7 +14,7 @@ from gmld_logs.cli.progress import progress_bar
 
 def simulate(
     out: Annotated[Path, typer.Option("--out", "-o", help="New directory for logs and truth.")],
-    world: Annotated[str, typer.Option(help="urban, suburban, forest or campus.")] = "urban",
+    world: Annotated[str, typer.Option(help="urban, suburban, forest, campus, arcade.")] = "urban",
     aliasing: Annotated[bool, typer.Option(help="Repeat identical blocks along roads.")] = False,
     trajectory: Annotated[
         str, typer.Option(help="kitti00, procedural, or a TUM/KITTI pose file.")

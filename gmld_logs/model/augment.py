@@ -65,14 +65,15 @@ def augment_pair(
     rigid: bool = True,
     drop: float = 0.1,
     jitter_sigma: float = 0.01,
+    roll_pitch_deg: float = 3.0,
 ) -> tuple[NDArray[np.float32], NDArray[np.float32], F64]:
     """Augment both clouds and keep the ground truth exact.
 
     With rigid motions ``A`` and ``B`` (``a' = A a``, ``b' = B b``) the new ground truth is
     ``T_b'a' = B T_b_a A^-1``. Returns ``(points_a', points_b', T_b'a')``.
     """
-    A = random_rigid(rng) if rigid else np.eye(4)
-    B = random_rigid(rng) if rigid else np.eye(4)
+    A = random_rigid(rng, roll_pitch_deg=roll_pitch_deg) if rigid else np.eye(4)
+    B = random_rigid(rng, roll_pitch_deg=roll_pitch_deg) if rigid else np.eye(4)
     a = transform_cloud(A, augment_cloud(points_a, rng, drop, jitter_sigma))
     b = transform_cloud(B, augment_cloud(points_b, rng, drop, jitter_sigma))
     return a, b, B @ np.asarray(T_b_a, dtype=np.float64) @ inverse(A)

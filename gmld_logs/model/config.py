@@ -60,6 +60,13 @@ class TrainConfig(BaseModel):
         "(short-range scenes; never below 1.5 x the sensors' distance); None: always crop_radius.",
     )
     augment: bool = True
+    augment_roll_pitch_deg: float = Field(
+        3.0,
+        ge=0,
+        le=90,
+        description="Augmentation tilts each cloud by roll and pitch uniform in +- this (deg); "
+        "handheld and vehicle-mounted sensors tilt more than the paper's 3 deg.",
+    )
     positive_radius: float = Field(0.6, gt=0, description="Keypoint patch radius r (m).")
     overlap_threshold: float = Field(0.3, gt=0, description="Patch points this close overlap.")
     num_correspondences: int = Field(256, ge=3, description="s: correspondences for SVD.")

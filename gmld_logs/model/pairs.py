@@ -267,7 +267,8 @@ class PairDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, tor
     ``max_points``) before augmentation; with ``crop_radius_min`` each pair's radius is drawn
     uniformly from ``[crop_radius_min, crop_radius]`` (short-range scenes), but never below 1.5 x
     the distance between the two sensors, so the crops still overlap; ``augment`` applies a
-    random rigid motion, point drop and jitter to each cloud and composes the motions into
+    random rigid motion (roll and pitch within ``roll_pitch_deg``), point drop and jitter to
+    each cloud and composes the motions into
     ``T_b_a``. Item k of epoch e is deterministic: its generator is seeded with ``(seed, e, k)``
     (``set_epoch``).
     """
@@ -284,6 +285,7 @@ class PairDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, tor
         crop_radius_min: float | None = None,
         drop: float = 0.1,
         jitter_sigma: float = 0.01,
+        roll_pitch_deg: float = 3.0,
     ) -> None:
         self.clouds = clouds
         self.i = pairs["i"].to_numpy().astype(np.int64)
@@ -299,6 +301,7 @@ class PairDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, tor
         self.max_points = max_points
         self.drop = drop
         self.jitter_sigma = jitter_sigma
+        self.roll_pitch_deg = roll_pitch_deg
 
     def set_epoch(self, epoch: int) -> None:
         """Draw new augmentations (and subsets) for ``epoch``."""
@@ -319,7 +322,15 @@ class PairDataset(torch.utils.data.Dataset[tuple[torch.Tensor, torch.Tensor, tor
         a = crop_cloud(self.clouds[self.i[k]], rng, radius, self.max_points)
         b = crop_cloud(self.clouds[self.j[k]], rng, radius, self.max_points)
         if self.augment:
-            a, b, T = augment_pair(a, b, T, rng, drop=self.drop, jitter_sigma=self.jitter_sigma)
+            a, b, T = augment_pair(
+                a,
+                b,
+                T,
+                rng,
+                drop=self.drop,
+                jitter_sigma=self.jitter_sigma,
+                roll_pitch_deg=self.roll_pitch_deg,
+            )
         return (
             torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32)),
             torch.from_numpy(np.ascontiguousarray(b, dtype=np.float32)),

@@ -329,6 +329,7 @@ class Trainer:
             crop_radius=cfg.crop_radius,
             max_points=cfg.max_points,
             crop_radius_min=cfg.crop_radius_min,
+            roll_pitch_deg=cfg.augment_roll_pitch_deg,
         )
         end = cfg.steps if steps is None else min(cfg.steps, self.step + steps)
         while self.step < end:

@@ -56,7 +56,7 @@ class SimulateOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    world: Literal["urban", "suburban", "forest", "campus"] = "urban"
+    world: Literal["urban", "suburban", "forest", "campus", "arcade"] = "urban"
     aliasing: bool = Field(False, description="Repeated identical blocks along the roads.")
     trajectory: str = Field("kitti00", description="kitti00, procedural, or a TUM/KITTI file.")
     sessions: int = Field(4, ge=1)
@@ -108,16 +108,16 @@ def kitti00_path() -> Path:
 
 
 # Procedural street grids per world kind where they differ from the default (100 m blocks at
-# 8-12 m/s): the campus is walked along paths between small blocks.
-_PROCEDURAL_LAYOUT: dict[str, dict[str, Any]] = {
-    "campus": {
-        "size": 200.0,
-        "block_m": 40.0,
-        "corner_m": 6.0,
-        "min_turn_radius_m": 4.0,
-        "speed_range_mps": (1.0, 1.8),
-    },
+# 8-12 m/s): the campus (and the arcade, a campus with covered walkways) is walked along paths
+# between small blocks.
+_WALKED: dict[str, Any] = {
+    "size": 200.0,
+    "block_m": 40.0,
+    "corner_m": 6.0,
+    "min_turn_radius_m": 4.0,
+    "speed_range_mps": (1.0, 1.8),
 }
+_PROCEDURAL_LAYOUT: dict[str, dict[str, Any]] = {"campus": _WALKED, "arcade": _WALKED}
 
 
 def source_trajectory(options: SimulateOptions) -> Trajectory:

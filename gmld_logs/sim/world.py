@@ -37,7 +37,7 @@ F64 = NDArray[np.float64]
 F32 = NDArray[np.float32]
 I64 = NDArray[np.int64]
 
-WORLD_KINDS = ("urban", "suburban", "forest", "campus")
+WORLD_KINDS = ("urban", "suburban", "forest", "campus", "arcade")
 GROUND_RES = 3.0
 ALIAS_PERIOD = 48.0
 LABELS: dict[str, int] = {
@@ -157,6 +157,7 @@ _SPECS = {
     # Narrow paths between buildings and trees a few metres away: short-range scenes, as in a
     # courtyard walked with a hand-held scanner.
     "campus": _Spec(half_width=2.0, base_amp=1.0, bump_amp=0.1, noise_amp=0.04),
+    "arcade": _Spec(half_width=2.0, base_amp=1.0, bump_amp=0.1, noise_amp=0.04),
 }
 
 
@@ -909,11 +910,57 @@ def _build_campus(ctx: _Ctx) -> None:
     _linear(ctx, 20.0, hw + 2.4, 0.3, 67, "fence")
 
 
+def _canopies(ctx: _Ctx, spacing: float, salt: int) -> None:
+    """Covered walkways: roof slabs 4-6 m above stretches of the path, on four columns each;
+    a third of them under a second, wider slab 4-5 m higher (an upper storey's underside), so a
+    walker sees ceilings overhead as well as walls and ground."""
+    hw = ctx.spec.half_width
+    xy, u, _, normal = ctx.band(spacing, salt, 7, (0.0, 0.05))
+    keep = u[:, 0] < 0.7
+    xy, u, normal = xy[keep], u[keep], normal[keep]
+    n = len(xy)
+    if n == 0:
+        return
+    tangent = np.column_stack([normal[:, 1], -normal[:, 0]])
+    z = ctx.z(xy)
+    length = spacing * (0.8 + 0.4 * u[:, 1])
+    width = 2.0 * hw + 2.0 + 2.0 * u[:, 2]
+    low = 4.0 + 2.0 * u[:, 3]
+    yaw = _facing_yaw(normal)
+    ones = np.ones(n)
+    slab = np.column_stack([xy, z + low, length, width, 0.4 * ones, yaw, ones])
+    ctx.boxes.add("building", slab)
+    upper = u[:, 4] < 0.35
+    high = slab[upper].copy()
+    high[:, 2] += 4.0 + u[upper, 5]
+    high[:, 3] += 4.0
+    high[:, 4] += 4.0
+    high[:, 5] = 0.6
+    ctx.boxes.add("building", high)
+    for along in (-0.45, 0.45):
+        for across in (-1.0, 1.0):
+            foot = (
+                xy
+                + along * length[:, None] * tangent
+                + across * (0.5 * width[:, None] - 0.3) * normal
+            )
+            size = np.column_stack([0.35 * ones, 0.35 * ones, low + 0.2])
+            ctx.boxes.add("pole", np.column_stack([foot, z - 0.2, size, yaw, ones]))
+    ctx.tally("canopies", n)
+
+
+def _build_arcade(ctx: _Ctx) -> None:
+    """The campus with covered walkways over most of its paths."""
+    _build_campus(ctx)
+    _canopies(ctx, 12.0, 68)
+
+
 _BUILDERS = {
     "urban": _build_urban,
     "suburban": _build_suburban,
     "forest": _build_forest,
     "campus": _build_campus,
+    "arcade": _build_arcade,
 }
 
 

@@ -442,6 +442,30 @@ def test_pair_dataset_random_crop_radius() -> None:
         PairDataset(clouds, pairs, crop_radius=5.0, crop_radius_min=6.0)
 
 
+def _tilt_deg(T: torch.Tensor) -> float:
+    """Angle between the z axes of the two augmented frames of a pair's ``T_b_a``."""
+    return math.degrees(math.acos(max(-1.0, min(1.0, float(T[2, 2])))))
+
+
+def test_pair_dataset_tilt_range_is_configurable() -> None:
+    T, clouds = _straight_world(3, 2.0)
+    pairs = mine_pairs(T, ["s"] * 3, max_distance=3.0, clouds=clouds)
+
+    def tilts(deg: float) -> list[float]:
+        data = PairDataset(clouds, pairs, augment=True, seed=1, roll_pitch_deg=deg)
+        out = []
+        for epoch in range(60):
+            data.set_epoch(epoch)
+            out.append(_tilt_deg(data[0][2]))
+        return out
+
+    small, large = tilts(3.0), tilts(15.0)
+    # two independent tilts of at most sqrt(2) x the bound each
+    assert max(small) <= 2 * 3 * math.sqrt(2) + 1e-3
+    assert max(large) <= 2 * 15 * math.sqrt(2) + 1e-3 and max(large) > 2 * 3 * math.sqrt(2)
+    assert np.median(large) > 3 * np.median(small)
+
+
 def test_load_keyframes_and_ground_truth_roundtrip(tmp_path: Path) -> None:
     T, clouds = _straight_world(4, 2.0)
     stamps = np.arange(4, dtype=np.int64) * 100_000_000 + 1_000

@@ -108,10 +108,12 @@ def test_nothing_is_placed_on_the_road(kind: str) -> None:
     w = world(kind)
     t = np.linspace(0.0, 1.0, 400)[:, None]
     centre = np.vstack([a + t * (b - a) for a, b in itertools.pairwise(SQUARE)])
+    # from high above; in the arcade from under its roofs (at least 4 m up), which span the road
+    top = w.ground_height(centre) + 3.5 if kind == "arcade" else np.full(len(centre), 500.0)
     rays = np.zeros((len(centre), 6), np.float32)
-    rays[:, :2], rays[:, 2], rays[:, 5] = centre, 500.0, -1.0
+    rays[:, :2], rays[:, 2], rays[:, 5] = centre, top, -1.0
     hit = w.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
-    z = 500.0 - hit["t_hit"].numpy()
+    z = top - hit["t_hit"].numpy()
     assert np.allclose(z, w.ground_height(centre), atol=1e-3)
     assert np.all(w.labels[hit["primitive_ids"].numpy()] == LABELS["road"])
 
@@ -181,7 +183,7 @@ def test_aliasing_world_repeats_along_the_road(kind: str) -> None:
 
 
 def test_world_kinds_have_their_objects() -> None:
-    urban, suburban, forest, campus = (world(k).counts for k in WORLD_KINDS)
+    urban, suburban, forest, campus, arcade = (world(k).counts for k in WORLD_KINDS)
     for key in ("buildings", "trees", "poles", "cars", "walls", "fences", "signs"):
         assert urban.get(key, 0) > 0, key
     for key in ("houses", "trees", "hedges", "cars"):
@@ -189,6 +191,7 @@ def test_world_kinds_have_their_objects() -> None:
     for key in ("buildings", "trees", "bushes", "poles", "walls", "fences"):
         assert campus.get(key, 0) > 0, key
     assert "cars" not in campus
+    assert arcade["canopies"] > 0 and "canopies" not in campus
     assert forest["trees"] > 5 * forest.get("huts", 0) and forest["trees"] > urban["trees"]
     assert 10_000 < len(world().triangles) < 400_000
     with pytest.raises(ValueError, match="unknown world kind"):
@@ -211,6 +214,25 @@ def _free_range(w: World) -> np.ndarray:
 def test_campus_is_a_short_range_world() -> None:
     campus, urban = np.median(_free_range(world("campus"))), np.median(_free_range(world()))
     assert campus < 20.0 and campus < 0.7 * urban
+
+
+def _overhead(w: World) -> np.ndarray:
+    """Distance straight up to the first surface, from 1.73 m above the road centre of SQUARE."""
+    t = np.linspace(0.02, 0.98, 50)[:, None]
+    centre = np.vstack([a + t * (b - a) for a, b in itertools.pairwise(SQUARE)])
+    rays = np.zeros((len(centre), 6), np.float32)
+    rays[:, :2] = centre
+    rays[:, 2] = w.ground_height(centre) + 1.73
+    rays[:, 5] = 1.0
+    hit = w.scene.cast_rays(o3d.core.Tensor.from_numpy(rays))
+    return hit["t_hit"].numpy()
+
+
+def test_arcade_walkways_are_covered_and_the_campus_is_not() -> None:
+    arcade, campus = _overhead(world("arcade")), _overhead(world("campus"))
+    covered = arcade < 12.0
+    assert 0.4 < covered.mean() < 0.95 and (campus < 12.0).mean() < 0.1
+    assert np.all(arcade[covered] > 2.0)  # ceilings are well above a walker's sensor
 
 
 def test_urban_facades_are_not_flat() -> None:

@@ -1,0 +1,41 @@
+# `gmld train --config pipelines/train-arcade.yaml`: session 14's fine-tune of the shipped weights
+# for scenes like the real BALM courtyard: the HDL-64E training worlds plus two `arcade` worlds
+# (campus paths under covered walkways, OS0-128 class sensor: ceilings overhead, as in BALM's
+# scans), with tilts of up to 10 deg (BALM's handheld sensor tilts a median 10 deg, up to
+# 37 deg; the paper's augmentation is 3 deg). 1,500 steps on 2 CPU threads; see docs/model.md.
+train:
+  model:
+    voxel: 0.3
+    num_stages: 4
+    init_dim: 16
+    dense_dim: 64
+    neighbor_limits: [32, 32, 32, 32]
+    keypoint_k: 64
+    keypoint_dilation: 2
+    descriptor_dim: 256
+    heads: 4
+    layers: 3
+    use_keypoints: true
+    use_plane: true
+  train_data: [data/train, data/train-arcade]
+  val_data: [data/val]
+  out: runs/cpu-a14
+  init_from: gmld_logs/weights/gmld-cpu.pt   # continue from the shipped weights
+  seed: 14
+  steps: 1500
+  threads: 2
+  lr: 0.0003
+  lr_decay: 0.95
+  lr_decay_every: 1000
+  pair_max_distance: 10.0
+  pair_min_overlap: 0.3
+  crop_radius: 40.0
+  max_points: 12000
+  augment_roll_pitch_deg: 10.0
+  positive_radius: 0.6
+  overlap_threshold: 0.3
+  num_correspondences: 256
+  checkpoint_every: 50
+  transform_warmup_steps: 20000
+  val_every: 250
+  val_pairs: 30

@@ -1,0 +1,160 @@
+"""Why descriptor-only registration fails: keypoint repeatability against descriptor precision.
+
+Usage: .venv/bin/python tools/descriptor_diagnostics.py [--model PATH] [--sim data/val ...]
+       [--balm DIR] [--max-pairs 30] [--level none|truth] [--features descriptors|backbone]
+Takes `tools/eval_registration.py`'s pairs (within 5 m, the same sample) and prints per data set,
+as a Markdown table: keypoints per cloud; repeatability (share of the first cloud's keypoints
+with a keypoint of the second within 0.6 m under the true pose); precision (of those, the share
+whose descriptor nearest neighbour lies within 0.6 m of the true position); mutual nearest
+neighbours per pair and their precision; the inlier ratio of the s = 256 best; and the same
+repeatability and precision for a "self pair": each cloud against a random half of its own
+points turned by a random yaw and shifted 2 m, which keeps the scene and changes only the
+sampling and the frame. `--level truth` turns every cloud into the ground truth's world
+orientation before describing (no relative rotation is left, nor any sensor tilt);
+`--features backbone` matches the keypoint features before the geometric transformer.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import numpy as np
+import polars as pl
+import torch
+from eval_registration import ROOT, data_sets
+from torch.nn import functional
+
+from gmld_logs.model.describer import GmldDescriber
+from gmld_logs.model.match_quality import match_quality, squared_distances, transform_points
+from gmld_logs.model.pairs import clouds_of, crop_cloud, mine_pairs, transforms_of
+
+RADIUS = 0.6
+
+
+class Features:
+    """Keypoints and descriptors (or backbone features) of clouds, in each cloud's own frame."""
+
+    def __init__(self, describer: GmldDescriber, backbone: bool) -> None:
+        self.describer, self.backbone = describer, backbone
+
+    @torch.no_grad()
+    def __call__(
+        self, points: np.ndarray, R: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(keypoints, features)``; with ``R`` the model sees the cloud turned by ``R``."""
+        if R is not None:
+            points = (points @ R.T).astype(np.float32)
+        if self.backbone:
+            model = self.describer.model
+            radius = self.describer.crop_radius
+            pyramid = model.prepare(crop_cloud(points, None, radius) if radius else points)
+            feats = torch.ones((pyramid.points[0].shape[0], 1))
+            kp = model.keypoints(model.backbone(feats, pyramid))
+            keypoints = kp.points.numpy()
+            features = functional.normalize(kp.feats, dim=1).numpy()
+        else:
+            out = self.describer.describe(points)
+            keypoints, features = out.keypoints, out.descriptors
+        if R is not None:
+            keypoints = keypoints @ R  # back into the cloud's own frame
+        return keypoints.astype(np.float64), features
+
+
+def best_inlier_ratio(
+    kp_a: np.ndarray, f_a: np.ndarray, kp_b: np.ndarray, f_b: np.ndarray, T_b_a: np.ndarray
+) -> float:
+    """Inlier ratio (0.6 m) of the 256 smallest descriptor distances."""
+    d2 = squared_distances(f_a, f_b).reshape(-1)
+    top = np.argsort(d2, kind="stable")[:256]
+    ia, ib = np.divmod(top, len(f_b))
+    moved = transform_points(kp_a[ia], T_b_a)
+    return float((np.linalg.norm(moved - kp_b[ib], axis=1) < RADIUS).mean())
+
+
+def self_pair(
+    features: Features, points: np.ndarray, rng: np.random.Generator
+) -> tuple[float, float]:
+    """Repeatability and precision of a cloud against a yawed, shifted random half of itself."""
+    yaw = rng.uniform(-np.pi, np.pi)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
+    T[:2, 3] = 2.0 * np.array([np.cos(yaw), np.sin(yaw)])
+    half = points[rng.random(len(points)) < 0.5]
+    kp_a, f_a = features(points)
+    kp_b, f_b = features(transform_points(half, T).astype(np.float32))
+    q = match_quality(kp_a, f_a, kp_b, f_b, T, RADIUS)
+    return q.repeatability, q.precision
+
+
+def diagnose(
+    keyframes: pl.DataFrame, features: Features, max_pairs: int, level: bool
+) -> dict[str, float]:
+    """Mean figures over the data set's sampled pairs."""
+    T_world = transforms_of(keyframes["T_world_sensor"])
+    pairs = mine_pairs(
+        T_world,
+        keyframes["session"].to_numpy(),
+        max_distance=5.0,
+        clouds=None,
+        min_index_gap=30,
+    )
+    if pairs.height > max_pairs:
+        pairs = pairs.sample(max_pairs, seed=0)  # eval_registration's sample
+    clouds = clouds_of(keyframes["points"])
+    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    rng = np.random.default_rng(0)
+    rows, selfs = [], []
+    for i, j, T_flat in pairs.select("i", "j", "T_j_i").iter_rows():
+        for k in (i, j):
+            if k not in cache:
+                cache[k] = features(clouds[k], T_world[k][:3, :3] if level else None)
+        (kp_a, f_a), (kp_b, f_b) = cache[i], cache[j]
+        T = np.asarray(T_flat).reshape(4, 4)
+        q = match_quality(kp_a, f_a, kp_b, f_b, T, RADIUS)
+        inliers = best_inlier_ratio(kp_a, f_a, kp_b, f_b, T)
+        rows.append(
+            (len(kp_a), q.repeatability, q.precision, q.mutual, q.mutual_precision, inliers)
+        )
+    for k in sorted(cache)[:: max(1, len(cache) // 8)]:
+        selfs.append(self_pair(features, clouds[k], rng))
+    r, s = np.asarray(rows, float), np.asarray(selfs, float)
+    names = ["keypoints", "repeatability", "precision", "mutual", "mutual_precision", "inliers"]
+    out = {n: float(np.nanmean(r[:, c])) for c, n in enumerate(names)}
+    out |= {"pairs": len(r), "self_repeatability": float(s[:, 0].mean())}
+    out |= {"self_precision": float(np.nanmean(s[:, 1]))}
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--model", type=Path, default=None)
+    parser.add_argument("--sim", type=Path, nargs="*", default=[ROOT / "data" / "val"])
+    parser.add_argument(
+        "--balm", type=Path, default=ROOT.parent / "shared" / "data" / "balm_realworld"
+    )
+    parser.add_argument("--max-pairs", type=int, default=30)
+    parser.add_argument("--crop-radius", type=float, default=40.0)
+    parser.add_argument("--level", choices=["none", "truth"], default="none")
+    parser.add_argument("--features", choices=["descriptors", "backbone"], default="descriptors")
+    args = parser.parse_args()
+    describer = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
+    features = Features(describer, backbone=args.features == "backbone")
+    print(
+        "| data | pairs | keypoints | repeatability | precision | mutual matches "
+        "| mutual precision | inlier ratio of the 256 best | self-pair repeatability "
+        "| self-pair precision |"
+    )
+    print("|---|---|---|---|---|---|---|---|---|---|")
+    for name, keyframes in data_sets(args.sim, args.balm if args.balm.is_dir() else None):
+        r = diagnose(keyframes, features, args.max_pairs, args.level == "truth")
+        print(
+            f"| {name} | {r['pairs']} | {r['keypoints']:.0f} | {r['repeatability']:.3f} "
+            f"| {r['precision']:.3f} | {r['mutual']:.0f} | {r['mutual_precision']:.3f} "
+            f"| {r['inliers']:.3f} | {r['self_repeatability']:.3f} | {r['self_precision']:.3f} |",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()
