@@ -2,7 +2,7 @@
 # for scenes like the real BALM courtyard: the HDL-64E training worlds plus two `arcade` worlds
 # (campus paths under covered walkways, OS0-128 class sensor: ceilings overhead, as in BALM's
 # scans), with tilts of up to 10 deg (BALM's handheld sensor tilts a median 10 deg, up to
-# 37 deg; the paper's augmentation is 3 deg). 1,500 steps on 2 CPU threads; see docs/model.md.
+# 37 deg; the paper's augmentation is 3 deg). 1,000 steps on 2 CPU threads; see docs/model.md.
 train:
   model:
     voxel: 0.3
@@ -22,7 +22,7 @@ train:
   out: runs/cpu-a14
   init_from: gmld_logs/weights/gmld-cpu.pt   # continue from the shipped weights
   seed: 14
-  steps: 1500
+  steps: 1000
   threads: 2
   lr: 0.0003
   lr_decay: 0.95

@@ -6,7 +6,9 @@ Takes `tools/eval_registration.py`'s pairs (within 5 m, the same sample) and pri
 as a Markdown table: keypoints per cloud; repeatability (share of the first cloud's keypoints
 with a keypoint of the second within 0.6 m under the true pose); precision (of those, the share
 whose descriptor nearest neighbour lies within 0.6 m of the true position); mutual nearest
-neighbours per pair and their precision; the inlier ratio of the s = 256 best; and the same
+neighbours per pair and their precision; the inlier ratio of the s = 256 best; the share of
+keypoints more than 1 m above the sensor and of ceiling points (0.3 m voxels more than 1 m
+above the sensor on a surface within 25 deg of horizontal, from 20-neighbour normals); and the same
 repeatability and precision for a "self pair": each cloud against a random half of its own
 points turned by a random yaw and shifted 2 m, which keeps the scene and changes only the
 sampling and the frame. `--level truth` turns every cloud into the ground truth's world
@@ -23,13 +25,30 @@ import numpy as np
 import polars as pl
 import torch
 from eval_registration import ROOT, data_sets
+from scipy.spatial import cKDTree
 from torch.nn import functional
 
+from gmld_logs.geometry.voxel import voxel_downsample
 from gmld_logs.model.describer import GmldDescriber
 from gmld_logs.model.match_quality import match_quality, squared_distances, transform_points
 from gmld_logs.model.pairs import clouds_of, crop_cloud, mine_pairs, transforms_of
 
 RADIUS = 0.6
+ABOVE = 1.0  # m above the sensor: overhead structure
+
+
+def ceiling_share(points: np.ndarray, crop_radius: float | None) -> float:
+    """Share of a cloud's 0.3 m voxels above the sensor on near-horizontal surfaces."""
+    voxels = voxel_downsample(np.asarray(points, np.float32), 0.3)[0]
+    if crop_radius:
+        voxels = crop_cloud(voxels, None, crop_radius)
+    if len(voxels) < 20:
+        return float("nan")
+    _, idx = cKDTree(voxels).query(voxels, 20)
+    local = voxels[idx] - voxels[idx].mean(axis=1, keepdims=True)
+    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    vertical_normal = np.abs(vectors[:, 2, 0]) > np.cos(np.radians(25.0))
+    return float(np.mean(vertical_normal & (voxels[:, 2] > ABOVE)))
 
 
 class Features:
@@ -88,7 +107,11 @@ def self_pair(
 
 
 def diagnose(
-    keyframes: pl.DataFrame, features: Features, max_pairs: int, level: bool
+    keyframes: pl.DataFrame,
+    features: Features,
+    max_pairs: int,
+    level: bool,
+    crop_radius: float | None,
 ) -> dict[str, float]:
     """Mean figures over the data set's sampled pairs."""
     T_world = transforms_of(keyframes["T_world_sensor"])
@@ -116,13 +139,15 @@ def diagnose(
         rows.append(
             (len(kp_a), q.repeatability, q.precision, q.mutual, q.mutual_precision, inliers)
         )
+    high = [float(np.mean(kp[:, 2] > ABOVE)) for kp, _ in cache.values()]
     for k in sorted(cache)[:: max(1, len(cache) // 8)]:
-        selfs.append(self_pair(features, clouds[k], rng))
+        selfs.append((*self_pair(features, clouds[k], rng), ceiling_share(clouds[k], crop_radius)))
     r, s = np.asarray(rows, float), np.asarray(selfs, float)
     names = ["keypoints", "repeatability", "precision", "mutual", "mutual_precision", "inliers"]
     out = {n: float(np.nanmean(r[:, c])) for c, n in enumerate(names)}
     out |= {"pairs": len(r), "self_repeatability": float(s[:, 0].mean())}
-    out |= {"self_precision": float(np.nanmean(s[:, 1]))}
+    out |= {"self_precision": float(np.nanmean(s[:, 1])), "ceiling": float(np.nanmean(s[:, 2]))}
+    out |= {"high": float(np.mean(high))}
     return out
 
 
@@ -142,16 +167,19 @@ def main() -> None:
     features = Features(describer, backbone=args.features == "backbone")
     print(
         "| data | pairs | keypoints | repeatability | precision | mutual matches "
-        "| mutual precision | inlier ratio of the 256 best | self-pair repeatability "
-        "| self-pair precision |"
+        "| mutual precision | inlier ratio of the 256 best | keypoints > 1 m above the sensor "
+        "| ceiling points | self-pair repeatability | self-pair precision |"
     )
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, keyframes in data_sets(args.sim, args.balm if args.balm.is_dir() else None):
-        r = diagnose(keyframes, features, args.max_pairs, args.level == "truth")
+        r = diagnose(
+            keyframes, features, args.max_pairs, args.level == "truth", args.crop_radius or None
+        )
         print(
             f"| {name} | {r['pairs']} | {r['keypoints']:.0f} | {r['repeatability']:.3f} "
             f"| {r['precision']:.3f} | {r['mutual']:.0f} | {r['mutual_precision']:.3f} "
-            f"| {r['inliers']:.3f} | {r['self_repeatability']:.3f} | {r['self_precision']:.3f} |",
+            f"| {r['inliers']:.3f} | {r['high']:.3f} | {r['ceiling']:.3f} "
+            f"| {r['self_repeatability']:.3f} | {r['self_precision']:.3f} |",
             flush=True,
         )
 
