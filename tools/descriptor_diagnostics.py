@@ -24,14 +24,14 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import torch
-from eval_registration import ROOT, data_sets
+from eval_registration import add_data_options, benchmark_pairs, data_sets, sample_pairs
 from scipy.spatial import cKDTree
 from torch.nn import functional
 
 from gmld_logs.geometry.voxel import voxel_downsample
 from gmld_logs.model.describer import GmldDescriber
 from gmld_logs.model.match_quality import match_quality, squared_distances, transform_points
-from gmld_logs.model.pairs import clouds_of, crop_cloud, mine_pairs, transforms_of
+from gmld_logs.model.pairs import clouds_of, crop_cloud, transforms_of
 
 RADIUS = 0.6
 ABOVE = 1.0  # m above the sensor: overhead structure
@@ -115,15 +115,7 @@ def diagnose(
 ) -> dict[str, float]:
     """Mean figures over the data set's sampled pairs."""
     T_world = transforms_of(keyframes["T_world_sensor"])
-    pairs = mine_pairs(
-        T_world,
-        keyframes["session"].to_numpy(),
-        max_distance=5.0,
-        clouds=None,
-        min_index_gap=30,
-    )
-    if pairs.height > max_pairs:
-        pairs = pairs.sample(max_pairs, seed=0)  # eval_registration's sample
+    pairs = sample_pairs(benchmark_pairs(keyframes), max_pairs)
     clouds = clouds_of(keyframes["points"])
     cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
     rng = np.random.default_rng(0)
@@ -154,11 +146,7 @@ def diagnose(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None)
-    parser.add_argument("--sim", type=Path, nargs="*", default=[ROOT / "data" / "val"])
-    parser.add_argument(
-        "--balm", type=Path, default=ROOT.parent / "shared" / "data" / "balm_realworld"
-    )
-    parser.add_argument("--max-pairs", type=int, default=30)
+    add_data_options(parser, max_pairs=30)
     parser.add_argument("--crop-radius", type=float, default=40.0)
     parser.add_argument("--level", choices=["none", "truth"], default="none")
     parser.add_argument("--features", choices=["descriptors", "backbone"], default="descriptors")

@@ -61,6 +61,32 @@ def data_sets(sim: list[Path], balm: Path | None) -> list[tuple[str, pl.DataFram
     return out
 
 
+def add_data_options(parser: argparse.ArgumentParser, max_pairs: int) -> None:
+    """``--sim``, ``--balm`` and ``--max-pairs``, shared by the tools that use these pairs."""
+    parser.add_argument("--sim", type=Path, nargs="*", default=[ROOT / "data" / "val"])
+    parser.add_argument(
+        "--balm", type=Path, default=ROOT.parent / "shared" / "data" / "balm_realworld"
+    )
+    parser.add_argument("--max-pairs", type=int, default=max_pairs)
+
+
+def benchmark_pairs(keyframes: pl.DataFrame) -> pl.DataFrame:
+    """Every keyframe pair within 5 m in the ground truth: inter-session, plus revisits inside
+    a session at least 30 keyframes apart."""
+    return mine_pairs(
+        transforms_of(keyframes["T_world_sensor"]),
+        keyframes["session"].to_numpy(),
+        max_distance=5.0,
+        clouds=None,
+        min_index_gap=30,
+    )
+
+
+def sample_pairs(pairs: pl.DataFrame, max_pairs: int, seed: int = 0) -> pl.DataFrame:
+    """At most ``max_pairs`` of them, a fixed random sample (the same in every tool)."""
+    return pairs.sample(max_pairs, seed=seed) if pairs.height > max_pairs else pairs
+
+
 def _summary(
     re: list[float], te: list[float], seconds: float, inliers: list[float]
 ) -> dict[str, float]:
@@ -100,12 +126,7 @@ def evaluate(
     seed: int = 0,
     noise: float = 0.0,
 ) -> dict[str, dict[str, float]]:
-    T = transforms_of(keyframes["T_world_sensor"])
-    pairs = mine_pairs(
-        T, keyframes["session"].to_numpy(), max_distance=5.0, clouds=None, min_index_gap=30
-    )
-    if pairs.height > max_pairs:
-        pairs = pairs.sample(max_pairs, seed=seed)
+    pairs = sample_pairs(benchmark_pairs(keyframes), max_pairs, seed)
     clouds = clouds_of(keyframes["points"])
     if noise > 0:
         clouds = add_noise(clouds, noise, seed)
@@ -150,11 +171,7 @@ def evaluate(
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None)
-    parser.add_argument("--sim", type=Path, nargs="*", default=[ROOT / "data" / "val"])
-    parser.add_argument(
-        "--balm", type=Path, default=ROOT.parent / "shared" / "data" / "balm_realworld"
-    )
-    parser.add_argument("--max-pairs", type=int, default=200)
+    add_data_options(parser, max_pairs=200)
     parser.add_argument("--methods", default="gmld,fpfh")
     parser.add_argument(
         "--crop-radius",

@@ -11,15 +11,14 @@ share of inter-session pairs, as a Markdown table.
 from __future__ import annotations
 
 import argparse
-from pathlib import Path
 
 import numpy as np
-from eval_registration import ROOT, data_sets
+from eval_registration import add_data_options, benchmark_pairs, data_sets, sample_pairs
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from gmld_logs.geometry.voxel import voxel_downsample
-from gmld_logs.model.pairs import clouds_of, crop_cloud, mine_pairs, transforms_of
+from gmld_logs.model.pairs import clouds_of, crop_cloud, transforms_of
 
 
 def overlap(a: np.ndarray, b: np.ndarray, T_b_a: np.ndarray) -> float:
@@ -31,11 +30,7 @@ def overlap(a: np.ndarray, b: np.ndarray, T_b_a: np.ndarray) -> float:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--sim", type=Path, nargs="*", default=[ROOT / "data" / "val"])
-    parser.add_argument(
-        "--balm", type=Path, default=ROOT.parent / "shared" / "data" / "balm_realworld"
-    )
-    parser.add_argument("--max-pairs", type=int, default=30)
+    add_data_options(parser, max_pairs=30)
     args = parser.parse_args()
     print(
         "| data | pairs within 5 m | sampled | distance (m) | heading change (deg) "
@@ -44,16 +39,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|---|---|---|")
     for name, keyframes in data_sets(args.sim, args.balm if args.balm.is_dir() else None):
         sessions = keyframes["session"].to_numpy()
-        pairs = mine_pairs(
-            transforms_of(keyframes["T_world_sensor"]),
-            sessions,
-            max_distance=5.0,
-            clouds=None,
-            min_index_gap=30,
-        )
+        pairs = benchmark_pairs(keyframes)
         total = pairs.height
-        if pairs.height > args.max_pairs:
-            pairs = pairs.sample(args.max_pairs, seed=0)  # eval_registration's sample
+        pairs = sample_pairs(pairs, args.max_pairs)
         clouds = clouds_of(keyframes["points"])
         i, j = pairs["i"].to_numpy(), pairs["j"].to_numpy()
         T = transforms_of(pairs["T_j_i"])
