@@ -28,10 +28,12 @@ from eval_registration import add_data_options, benchmark_pairs, data_sets, samp
 from scipy.spatial import cKDTree
 from torch.nn import functional
 
+from gmld_logs.geometry.se3 import transform_points
 from gmld_logs.geometry.voxel import voxel_downsample
 from gmld_logs.model.describer import GmldDescriber
-from gmld_logs.model.match_quality import match_quality, squared_distances, transform_points
+from gmld_logs.model.match_quality import match_quality
 from gmld_logs.model.pairs import clouds_of, crop_cloud, transforms_of
+from gmld_logs.model.registration import correspondence_inlier_ratio, top_correspondences
 
 RADIUS = 0.6
 ABOVE = 1.0  # m above the sensor: overhead structure
@@ -84,11 +86,9 @@ def best_inlier_ratio(
     kp_a: np.ndarray, f_a: np.ndarray, kp_b: np.ndarray, f_b: np.ndarray, T_b_a: np.ndarray
 ) -> float:
     """Inlier ratio (0.6 m) of the 256 smallest descriptor distances."""
-    d2 = squared_distances(f_a, f_b).reshape(-1)
-    top = np.argsort(d2, kind="stable")[:256]
-    ia, ib = np.divmod(top, len(f_b))
-    moved = transform_points(kp_a[ia], T_b_a)
-    return float((np.linalg.norm(moved - kp_b[ib], axis=1) < RADIUS).mean())
+    ia, ib, _ = top_correspondences(torch.from_numpy(f_a), torch.from_numpy(f_b), 256)
+    src, dst = torch.from_numpy(kp_a)[ia], torch.from_numpy(kp_b)[ib]
+    return correspondence_inlier_ratio(src, dst, torch.from_numpy(T_b_a), RADIUS)
 
 
 def self_pair(
@@ -101,7 +101,7 @@ def self_pair(
     T[:2, 3] = 2.0 * np.array([np.cos(yaw), np.sin(yaw)])
     half = points[rng.random(len(points)) < 0.5]
     kp_a, f_a = features(points)
-    kp_b, f_b = features(transform_points(half, T).astype(np.float32))
+    kp_b, f_b = features(transform_points(T, half).astype(np.float32))
     q = match_quality(kp_a, f_a, kp_b, f_b, T, RADIUS)
     return q.repeatability, q.precision
 

@@ -14,13 +14,9 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
+from gmld_logs.geometry.se3 import transform_points
+
 F = NDArray[np.floating]
-
-
-def transform_points(points: F, T: F) -> NDArray[np.float64]:
-    """``(n, 3)`` points mapped by the ``(4, 4)`` transform ``T``."""
-    p = np.asarray(points, np.float64)
-    return p @ np.asarray(T, np.float64)[:3, :3].T + np.asarray(T, np.float64)[:3, 3]
 
 
 def squared_distances(desc_a: F, desc_b: F) -> NDArray[np.float64]:
@@ -50,7 +46,7 @@ def match_quality(
     if len(kp_a) == 0 or len(kp_b) == 0:
         nan = float("nan")
         return MatchQuality(nan, nan, 0, nan)
-    moved = transform_points(kp_a, T_b_a)
+    moved = transform_points(np.asarray(T_b_a, np.float64), kp_a)
     kp_b64 = np.asarray(kp_b, np.float64)
     nearest, _ = cKDTree(kp_b64).query(moved)
     repeatable = nearest < radius
