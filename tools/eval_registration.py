@@ -22,6 +22,7 @@ import polars as pl
 import torch
 
 from gmld_logs.ingest.session import ingest_log
+from gmld_logs.model.data_roots import find_roots, root_keyframes
 from gmld_logs.model.describer import GmldDescriber
 from gmld_logs.model.pairs import (
     BALM_SESSIONS,
@@ -33,7 +34,7 @@ from gmld_logs.model.pairs import (
     transforms_of,
 )
 from gmld_logs.model.registration import correspondence_inlier_ratio, register_from_descriptors
-from gmld_logs.model.train import TRUTH, registration_errors
+from gmld_logs.model.train import registration_errors
 from gmld_logs.stages.describe import Describer
 from gmld_logs.stages.fpfh import FpfhDescriber
 from gmld_logs.stages.verify import VerifyConfig, best_correspondences, coarse_pose
@@ -44,12 +45,8 @@ ROOT = Path(__file__).resolve().parents[1]
 def data_sets(sim: list[Path], balm: Path | None) -> list[tuple[str, pl.DataFrame]]:
     """(name, keyframes with T_world_sensor) per data set."""
     out = []
-    for root in sim:
-        for sub in sorted(p for p in [root, *root.iterdir()] if (p / "work").is_dir()):
-            keyframes = attach_ground_truth(
-                load_keyframes(sub / "work"), load_ground_truth(sub / TRUTH)
-            )
-            out.append((f"sim {sub.name}", keyframes))
+    for root in find_roots(sim) if sim else []:
+        out.append((f"sim {root.name}", root_keyframes(root)))
     if balm is not None:
         work = Path(tempfile.mkdtemp(prefix="gmld-eval-balm-"))
         ingest_log(balm / "session_a.mcap", work)

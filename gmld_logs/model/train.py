@@ -25,18 +25,10 @@ import torch
 from gmld_logs.errors import StageError
 from gmld_logs.geometry.se3 import inverse, rotation_angle
 from gmld_logs.model.config import TrainConfig
+from gmld_logs.model.data_roots import find_roots, root_keyframes
 from gmld_logs.model.gmld_net import GmldNet
 from gmld_logs.model.losses import GmldLoss
-from gmld_logs.model.pairs import (
-    PairDataset,
-    attach_ground_truth,
-    clouds_of,
-    crop_cloud,
-    load_ground_truth,
-    load_keyframes,
-    mine_pairs,
-    transforms_of,
-)
+from gmld_logs.model.pairs import PairDataset, clouds_of, crop_cloud, mine_pairs, transforms_of
 from gmld_logs.model.registration import (
     correspondence_inlier_ratio,
     register_from_descriptors,
@@ -45,7 +37,6 @@ from gmld_logs.model.registration import (
 from gmld_logs.tables import atomic_path
 
 Progress = Callable[[int, int, dict[str, float]], None]
-TRUTH = Path("sim") / "ground_truth" / "ground_truth.parquet"
 
 
 @dataclass
@@ -54,21 +45,6 @@ class PairSet:
 
     clouds: list[np.ndarray]
     pairs: pl.DataFrame
-
-
-def _roots(paths: list[Path]) -> list[Path]:
-    roots = []
-    for path in paths:
-        if (path / "work").is_dir():
-            roots.append(path)
-        else:
-            roots += sorted(p for p in path.iterdir() if (p / "work").is_dir())
-    if not roots:
-        raise StageError(
-            f"no training data under {', '.join(map(str, paths))}: make it with "
-            "tools/make_training_data.py (folders with work/ and sim/ground_truth)"
-        )
-    return roots
 
 
 def _pairs_of_root(
@@ -82,7 +58,7 @@ def _pairs_of_root(
     """Clouds and pairs of one data root; the pairs are cached beside the data."""
     kind = "eval-5m-gap30" if evaluation else f"train-{max_distance}m-{min_overlap}"
     cache = root / f"pairs-{kind}.parquet"
-    keyframes = attach_ground_truth(load_keyframes(root / "work"), load_ground_truth(root / TRUTH))
+    keyframes = root_keyframes(root)
     clouds = clouds_of(keyframes["points"])
     if cache.exists():
         return clouds, pl.read_parquet(cache)
@@ -116,7 +92,7 @@ def load_pairs(
     thousand keyframes); later loads read them from the root's cache."""
     clouds: list[np.ndarray] = []
     tables = []
-    for root in _roots(paths):
+    for root in find_roots(paths):
         found, pairs = _pairs_of_root(
             root,
             evaluation=evaluation,

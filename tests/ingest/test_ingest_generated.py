@@ -154,11 +154,14 @@ def test_default_information_follows_the_sigma_options(tmp_path: Path) -> None:
     assert t["keyframes"]["intensity"].to_list() == [None, None, None]
 
 
-@pytest.mark.parametrize(("batch_keyframes", "write_keyframes", "groups"), [
-    (1, 32, [1] * 7),  # the default: one keyframe a row group, all in one write
-    (1, 2, [1] * 7),  # several writes of two keyframes each
-    (3, 2, [3, 3, 1]),  # buffering rounds up to whole row groups
-])
+@pytest.mark.parametrize(
+    ("batch_keyframes", "write_keyframes", "groups"),
+    [
+        (1, 32, [1] * 7),  # the default: one keyframe a row group, all in one write
+        (1, 2, [1] * 7),  # several writes of two keyframes each
+        (3, 2, [3, 3, 1]),  # buffering rounds up to whole row groups
+    ],
+)
 def test_keyframe_row_groups_follow_batch_keyframes(
     tmp_path: Path,
     monkeypatch: pytest.MonkeyPatch,
