@@ -103,7 +103,8 @@ def make_log_root(
     ``truth`` (sessions renamed by ``session_map``) whose sensor lies in ``region``, so keyframes
     outside it are left out of every pair. The root is built beside ``out`` and renamed onto it
     once complete; the inputs are only read. Returns ``(keyframes ingested, keyframes with
-    ground truth)``. ``StageError`` when ``out`` exists or no keyframe gets a pose."""
+    ground truth)``. ``StageError`` when ``out`` exists, no pose lies in the region or no keyframe
+    gets a pose."""
     out = Path(out)
     if out.exists():
         raise StageError(f"{out}: exists already; choose a new --out")
@@ -111,6 +112,8 @@ def make_log_root(
     if region is not None:
         T = matrices_from_column(poses["T_world_sensor"].to_arrow())
         poses = poses.filter(pl.Series(region.contains(T[:, :2, 3])))
+        if poses.height == 0:
+            raise StageError(f"{truth}: no sensor pose lies in {region}; widen the bounds")
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(f".{out.name}.tmp-{os.getpid()}")
     try:
