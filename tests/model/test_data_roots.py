@@ -24,7 +24,7 @@ from tests.ingest.synthetic_logs import log_path, odom_log
 
 
 def _log_and_truth(tmp_path: Path, session_name: str = "run1") -> tuple[Path, Path, np.ndarray]:
-    """An 8-keyframe MCAP log and a csv of its sensor poses (world = odom), named ``session_name``."""
+    """An 8-keyframe MCAP log and a csv of its sensor poses (world = odom) as ``session_name``."""
     log = odom_log(np.random.default_rng(5), n=8, points=300)
     path = log.builder.write(log_path(tmp_path, "mcap", "drive"), "mcap")
     T = log.T_odom_lidar
