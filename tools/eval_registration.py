@@ -8,6 +8,8 @@ of the recalled pairs, per data set and method, as a Markdown table. Two estimat
 `svd` is the paper's (SVD on all s best correspondences), `svd+clique` first keeps the maximum
 clique of length-consistent correspondences (the verify stage's coarse pose, still no GICP). The
 inlier ratio is the share of the s best correspondences within 0.6 m under the true pose.
+`--sim` takes data roots: simulated ones (tools/make_training_data.py) or roots of your own logs
+(tools/make_log_training_data.py); `--balm none` leaves out the real BALM pairs.
 """
 
 from __future__ import annotations
@@ -22,7 +24,7 @@ import polars as pl
 import torch
 
 from gmld_logs.ingest.session import ingest_log
-from gmld_logs.model.data_roots import find_roots, root_keyframes
+from gmld_logs.model.data_roots import TRUTH_FILES, find_roots, root_keyframes, truth_file
 from gmld_logs.model.describer import GmldDescriber
 from gmld_logs.model.pairs import (
     BALM_SESSIONS,
@@ -46,7 +48,8 @@ def data_sets(sim: list[Path], balm: Path | None) -> list[tuple[str, pl.DataFram
     """(name, keyframes with T_world_sensor) per data set."""
     out = []
     for root in find_roots(sim) if sim else []:
-        out.append((f"sim {root.name}", root_keyframes(root)))
+        simulated = truth_file(root) == root / TRUTH_FILES[0]
+        out.append((f"sim {root.name}" if simulated else root.name, root_keyframes(root)))
     if balm is not None:
         work = Path(tempfile.mkdtemp(prefix="gmld-eval-balm-"))
         ingest_log(balm / "session_a.mcap", work)
