@@ -78,6 +78,9 @@ class TrainConfig(BaseModel):
     )
     checkpoint_every: int = Field(100, ge=1)
     val_every: int = Field(500, ge=1)
+    keep_validated: bool = Field(
+        True, description="Keep the weights of each validated step in <out>/validated/."
+    )
     val_pairs: int = Field(100, ge=1)
     device: str = "cpu"
     threads: int | None = Field(None, description="torch CPU threads (default: all cores).")

@@ -182,6 +182,19 @@ class Trainer:
                 pl.DataFrame(self._pending).write_parquet(tmp)
             self._pending = []
 
+    def keep_weights(self) -> Path:
+        """This step's weights (no optimiser state) as ``<out>/validated/step-<step>.pt``, for
+        averaging validated steps (``tools/export_weights.py --checkpoint``)."""
+        path = self.out / "validated" / f"step-{self.step:08d}.pt"
+        state = {
+            "model": self.model.state_dict(),
+            "step": self.step,
+            "model_config": json.loads(self.cfg.model.model_dump_json()),
+        }
+        with atomic_path(path) as tmp:
+            torch.save(state, tmp)
+        return path
+
     def _log(self, split: str, values: dict[str, float]) -> None:
         for metric, value in values.items():
             self._pending.append(
@@ -312,6 +325,8 @@ class Trainer:
             values = self.train_step(data)
             if val is not None and self.step % cfg.val_every == 0:
                 values.update({f"val_{k}": v for k, v in self.validate(val, cfg.val_pairs).items()})
+                if cfg.keep_validated:
+                    self.keep_weights()
             if self.step % cfg.checkpoint_every == 0 or self.step == end:
                 self.save()
             if progress is not None:

@@ -178,3 +178,26 @@ def test_validation_reports_recall_and_inlier_ratio(data_root: Path, tmp_path: P
     assert values["pairs"] == 3
     assert 0.0 <= values["recall"] <= 1.0
     assert 0.0 <= values["inlier_ratio"] <= 1.0
+
+
+def test_validated_steps_keep_their_weights(data_root: Path, tmp_path: Path) -> None:
+    from gmld_logs.model.describer import average_checkpoints
+
+    cfg = _config(data_root, tmp_path / "keep").model_copy(
+        update={"val_data": [data_root], "val_every": 2}
+    )
+    trainer = Trainer(cfg)
+    seen: list[int] = []
+    # the tiny set has no evaluation pairs (no revisits): stand in for validation itself
+    trainer.validate = lambda data, limit: seen.append(trainer.step) or {}  # type: ignore[method-assign]
+    trainer.run()
+    kept = sorted((tmp_path / "keep" / "validated").glob("*.pt"))
+    assert seen == [2, 4] and [p.name for p in kept] == ["step-00000002.pt", "step-00000004.pt"]
+    last = average_checkpoints([kept[-1]])["model"]
+    for name, value in trainer.model.state_dict().items():
+        assert torch.equal(last[name], value), name
+    assert torch.load(kept[0], weights_only=False)["step"] == 2
+    off = Trainer(cfg.model_copy(update={"out": tmp_path / "off", "keep_validated": False}))
+    off.validate = lambda data, limit: {}  # type: ignore[method-assign]
+    off.run()
+    assert not (tmp_path / "off" / "validated").exists()
