@@ -43,6 +43,7 @@ TRUTH_TOLERANCE_NS = 10_000_000
 
 def truth_file(root: Path) -> Path:
     """The ground-truth file of a data root; ``StageError`` naming what was looked for."""
+    root = Path(root)
     for name in TRUTH_FILES:
         if (root / name).is_file():
             return root / name
@@ -70,6 +71,7 @@ def find_roots(paths: Sequence[Path]) -> list[Path]:
 
 def root_keyframes(root: Path) -> pl.DataFrame:
     """Keyframes of a root with their ground-truth ``T_world_sensor`` (``attach_ground_truth``)."""
+    root = Path(root)
     truth = load_ground_truth(truth_file(root))
     return attach_ground_truth(load_keyframes(root / "work"), truth, TRUTH_TOLERANCE_NS)
 
