@@ -1,4 +1,4 @@
-"""tools/descriptor_diagnostics.py: the ceiling share counts overhead horizontal surfaces only."""
+"""tools/descriptor_diagnostics.py: ceiling share, surface variation, bands, rotation angles."""
 
 from __future__ import annotations
 
@@ -38,3 +38,32 @@ def test_ceiling_share_counts_overhead_horizontal_surfaces(tool: ModuleType) -> 
     assert share(floor, wall) == 0.0
     assert 0.3 < share(floor, ceiling) < 0.7
     assert share(floor, ceiling) > share(floor, ceiling, wall) > 0.1
+
+
+def test_surface_variation_tells_a_plane_from_scattered_points(tool: ModuleType) -> None:
+    rng = np.random.default_rng(1)
+    floor = _plane(rng, 20000, 2, -1.7)
+    bush = rng.uniform(-1.5, 1.5, (4000, 3)) + [5.0, 5.0, 0.0]
+    cloud = np.concatenate([floor, bush]).astype(np.float32)
+    v = tool.surface_variation(cloud, np.array([[-5.0, -5.0, -1.7], [5.0, 5.0, 0.0]]))
+    assert v[0] < 0.002  # a plane: no spread along its normal
+    assert v[1] > 0.2  # a volume of points: about 1/3
+
+
+def test_banded_splits_rows_into_half_open_bands_closed_at_the_top(tool: ModuleType) -> None:
+    values = np.array([0.0, 4.9, 5.0, 9.0, 10.0, 12.0])
+    outcomes = np.array([[1, 0.1], [1, 0.2], [0, 3.0], [1, 0.3], [0, 5.0], [1, 0.0]], float)
+    rows = tool.banded(values, outcomes, [0.0, 5.0, 10.0])
+    assert [(lo, hi) for lo, hi, *_ in rows] == [(0.0, 5.0), (5.0, 10.0)]
+    assert rows[0][2:] == (2 / 6, 1.0, pytest.approx(0.15))
+    assert rows[1][2] == 3 / 6 and rows[1][3] == pytest.approx(1 / 3)  # 10.0 in the last band
+    assert rows[1][4] == 3.0  # median error of 3.0, 0.3, 5.0
+
+
+def test_turn_deg_is_the_rotation_angle(tool: ModuleType) -> None:
+    from scipy.spatial.transform import Rotation
+
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(np.radians(70.0) * np.array([0.6, 0.0, 0.8])).as_matrix()
+    assert tool.turn_deg(T) == pytest.approx(70.0)
+    assert tool.turn_deg(np.eye(4)) == 0.0

@@ -2,6 +2,7 @@
 
 Usage: .venv/bin/python tools/descriptor_diagnostics.py [--model PATH] [--sim data/val ...]
        [--balm DIR] [--max-pairs 30] [--level none|truth] [--features descriptors|backbone]
+       [--by range|variation|turn]
 Takes `tools/eval_registration.py`'s pairs (within 5 m, the same sample) and prints per data set,
 as a Markdown table: keypoints per cloud; repeatability (share of the first cloud's keypoints
 with a keypoint of the second within 0.6 m under the true pose); precision (of those, the share
@@ -14,11 +15,18 @@ points turned by a random yaw and shifted 2 m, which keeps the scene and changes
 sampling and the frame. `--level truth` turns every cloud into the ground truth's world
 orientation before describing (no relative rotation is left, nor any sensor tilt);
 `--features backbone` matches the keypoint features before the geometric transformer.
+`--by` prints instead, per data set and band, the share of the repeatable keypoints in the band,
+their precision and the median distance from a keypoint's true position to its descriptor
+nearest neighbour: bands of the keypoint's range from its sensor (m), of the surface variation
+of its 20 nearest 0.3 m voxels (smallest covariance eigenvalue over their sum: 0 on a plane,
+1/3 for scattered points such as foliage), or of the pair's relative rotation (deg).
 """
 
 from __future__ import annotations
 
 import argparse
+from collections.abc import Iterator
+from itertools import pairwise
 from pathlib import Path
 
 import numpy as np
@@ -31,12 +39,55 @@ from torch.nn import functional
 from gmld_logs.geometry.se3 import transform_points
 from gmld_logs.geometry.voxel import voxel_downsample
 from gmld_logs.model.describer import GmldDescriber
-from gmld_logs.model.match_quality import match_quality
+from gmld_logs.model.match_quality import keypoint_outcomes, match_quality
 from gmld_logs.model.pairs import clouds_of, crop_cloud, transforms_of
 from gmld_logs.model.registration import correspondence_inlier_ratio, top_correspondences
 
 RADIUS = 0.6
 ABOVE = 1.0  # m above the sensor: overhead structure
+BANDS = {  # --by: band edges
+    "range": [0.0, 5.0, 10.0, 20.0, 40.0],
+    "variation": [0.0, 0.002, 0.02, 0.05, 0.34],
+    "turn": [0.0, 30.0, 90.0, 150.0, 180.0],
+}
+
+
+def local_eigen(voxels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ascending eigenvalues and eigenvectors of each voxel's 20 nearest voxels' scatter."""
+    _, idx = cKDTree(voxels).query(voxels, 20)
+    local = voxels[idx] - voxels[idx].mean(axis=1, keepdims=True)
+    values, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    return values, vectors
+
+
+def surface_variation(points: np.ndarray, at: np.ndarray) -> np.ndarray:
+    """Surface variation (smallest eigenvalue over the sum) of the 0.3 m voxel nearest each of
+    ``at``, from its 20 nearest voxels."""
+    voxels = voxel_downsample(np.asarray(points, np.float32), 0.3)[0].astype(np.float64)
+    values, _ = local_eigen(voxels)
+    _, nearest = cKDTree(voxels).query(at)
+    return values[nearest, 0] / np.maximum(values[nearest].sum(1), 1e-12)
+
+
+def turn_deg(T: np.ndarray) -> float:
+    """Rotation angle of a rigid transform, in degrees."""
+    return float(np.degrees(np.arccos(np.clip((np.trace(T[:3, :3]) - 1.0) / 2.0, -1.0, 1.0))))
+
+
+def banded(values: np.ndarray, outcomes: np.ndarray, edges: list[float]) -> list[tuple]:
+    """Per band ``[lo, hi)`` (the last one closed): share of the rows, precision, median error.
+
+    ``outcomes`` rows are ``(correct, error)`` of repeatable keypoints only.
+    """
+    rows = []
+    for n, (lo, hi) in enumerate(pairwise(edges)):
+        last = n == len(edges) - 2
+        m = (values >= lo) & ((values <= hi) if last else (values < hi))
+        share = float(m.mean()) if len(m) else float("nan")
+        precision = float(outcomes[m, 0].mean()) if m.any() else float("nan")
+        error = float(np.median(outcomes[m, 1])) if m.any() else float("nan")
+        rows.append((lo, hi, share, precision, error))
+    return rows
 
 
 def ceiling_share(points: np.ndarray, crop_radius: float | None) -> float:
@@ -46,9 +97,7 @@ def ceiling_share(points: np.ndarray, crop_radius: float | None) -> float:
         voxels = crop_cloud(voxels, None, crop_radius)
     if len(voxels) < 20:
         return float("nan")
-    _, idx = cKDTree(voxels).query(voxels, 20)
-    local = voxels[idx] - voxels[idx].mean(axis=1, keepdims=True)
-    _, vectors = np.linalg.eigh(np.einsum("nki,nkj->nij", local, local))
+    _, vectors = local_eigen(voxels)
     vertical_normal = np.abs(vectors[:, 2, 0]) > np.cos(np.radians(25.0))
     return float(np.mean(vertical_normal & (voxels[:, 2] > ABOVE)))
 
@@ -106,6 +155,25 @@ def self_pair(
     return q.repeatability, q.precision
 
 
+Described = tuple[np.ndarray, np.ndarray]
+
+
+def described_pairs(
+    keyframes: pl.DataFrame, features: Features, max_pairs: int, level: bool
+) -> Iterator[tuple[int, int, np.ndarray, Described, Described]]:
+    """``(i, j, T_j_i, (keypoints, features) of i, ... of j)`` for the data set's sampled
+    pairs; each keyframe is described once."""
+    T_world = transforms_of(keyframes["T_world_sensor"])
+    pairs = sample_pairs(benchmark_pairs(keyframes), max_pairs)
+    clouds = clouds_of(keyframes["points"])
+    cache: dict[int, Described] = {}
+    for i, j, T_flat in pairs.select("i", "j", "T_j_i").iter_rows():
+        for k in (i, j):
+            if k not in cache:
+                cache[k] = features(clouds[k], T_world[k][:3, :3] if level else None)
+        yield i, j, np.asarray(T_flat).reshape(4, 4), cache[i], cache[j]
+
+
 def diagnose(
     keyframes: pl.DataFrame,
     features: Features,
@@ -114,25 +182,20 @@ def diagnose(
     crop_radius: float | None,
 ) -> dict[str, float]:
     """Mean figures over the data set's sampled pairs."""
-    T_world = transforms_of(keyframes["T_world_sensor"])
-    pairs = sample_pairs(benchmark_pairs(keyframes), max_pairs)
     clouds = clouds_of(keyframes["points"])
-    cache: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+    described: dict[int, Described] = {}
     rng = np.random.default_rng(0)
     rows, selfs = [], []
-    for i, j, T_flat in pairs.select("i", "j", "T_j_i").iter_rows():
-        for k in (i, j):
-            if k not in cache:
-                cache[k] = features(clouds[k], T_world[k][:3, :3] if level else None)
-        (kp_a, f_a), (kp_b, f_b) = cache[i], cache[j]
-        T = np.asarray(T_flat).reshape(4, 4)
+    pairs = described_pairs(keyframes, features, max_pairs, level)
+    for i, j, T, (kp_a, f_a), (kp_b, f_b) in pairs:
+        described[i], described[j] = (kp_a, f_a), (kp_b, f_b)
         q = match_quality(kp_a, f_a, kp_b, f_b, T, RADIUS)
         inliers = best_inlier_ratio(kp_a, f_a, kp_b, f_b, T)
         rows.append(
             (len(kp_a), q.repeatability, q.precision, q.mutual, q.mutual_precision, inliers)
         )
-    high = [float(np.mean(kp[:, 2] > ABOVE)) for kp, _ in cache.values()]
-    for k in sorted(cache)[:: max(1, len(cache) // 8)]:
+    high = [float(np.mean(kp[:, 2] > ABOVE)) for kp, _ in described.values()]
+    for k in sorted(described)[:: max(1, len(described) // 8)]:
         selfs.append((*self_pair(features, clouds[k], rng), ceiling_share(clouds[k], crop_radius)))
     r, s = np.asarray(rows, float), np.asarray(selfs, float)
     names = ["keypoints", "repeatability", "precision", "mutual", "mutual_precision", "inliers"]
@@ -143,6 +206,26 @@ def diagnose(
     return out
 
 
+def keypoint_bands(
+    keyframes: pl.DataFrame, features: Features, max_pairs: int, level: bool, by: str
+) -> list[tuple]:
+    """:func:`banded` rows of the repeatable keypoints of the first cloud of every pair."""
+    clouds = clouds_of(keyframes["points"])
+    values, outcomes = [], []
+    pairs = described_pairs(keyframes, features, max_pairs, level)
+    for i, _, T, (kp_a, f_a), (kp_b, f_b) in pairs:
+        k = keypoint_outcomes(kp_a, f_a, kp_b, f_b, T, RADIUS)
+        if by == "range":
+            value = np.linalg.norm(kp_a, axis=1)
+        elif by == "variation":
+            value = surface_variation(clouds[i], kp_a)
+        else:
+            value = np.full(len(kp_a), turn_deg(T))
+        values.append(value[k.repeatable])
+        outcomes.append(np.column_stack([k.correct, k.error])[k.repeatable])
+    return banded(np.concatenate(values), np.concatenate(outcomes), BANDS[by])
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None)
@@ -150,16 +233,34 @@ def main() -> None:
     parser.add_argument("--crop-radius", type=float, default=40.0)
     parser.add_argument("--level", choices=["none", "truth"], default="none")
     parser.add_argument("--features", choices=["descriptors", "backbone"], default="descriptors")
+    parser.add_argument("--by", choices=sorted(BANDS), default=None)
     args = parser.parse_args()
     describer = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
     features = Features(describer, backbone=args.features == "backbone")
+    sets = data_sets(args.sim, args.balm if args.balm.is_dir() else None)
+    if args.by:
+        print(
+            f"| data | {args.by} band | share of repeatable keypoints | precision "
+            "| median error of the nearest neighbour (m) |"
+        )
+        print("|---|---|---|---|---|")
+        for name, keyframes in sets:
+            bands = keypoint_bands(
+                keyframes, features, args.max_pairs, args.level == "truth", args.by
+            )
+            for lo, hi, share, precision, error in bands:
+                print(
+                    f"| {name} | {lo:g}-{hi:g} | {share:.2f} | {precision:.3f} | {error:.2f} |",
+                    flush=True,
+                )
+        return
     print(
         "| data | pairs | keypoints | repeatability | precision | mutual matches "
         "| mutual precision | inlier ratio of the 256 best | keypoints > 1 m above the sensor "
         "| ceiling points | self-pair repeatability | self-pair precision |"
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
-    for name, keyframes in data_sets(args.sim, args.balm if args.balm.is_dir() else None):
+    for name, keyframes in sets:
         r = diagnose(
             keyframes, features, args.max_pairs, args.level == "truth", args.crop_radius or None
         )

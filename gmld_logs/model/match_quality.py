@@ -39,6 +39,28 @@ def _share(mask: NDArray[np.bool_]) -> float:
     return float(mask.mean()) if mask.size else float("nan")
 
 
+@dataclass(frozen=True)
+class KeypointOutcomes:
+    """Per keypoint of cloud a: its fate when matched against cloud b (arrays of length n_a)."""
+
+    repeatable: NDArray[np.bool_]  # a keypoint of b lies within the radius (true pose)
+    correct: NDArray[np.bool_]  # its descriptor nearest neighbour in b lies within the radius
+    error: NDArray[np.float64]  # distance from its true position to that nearest neighbour (m)
+    nearest: NDArray[np.intp]  # index of that nearest neighbour in b
+
+
+def keypoint_outcomes(
+    kp_a: F, desc_a: F, kp_b: F, desc_b: F, T_b_a: F, radius: float = 0.6
+) -> KeypointOutcomes:
+    """Repeatability and descriptor match of each of cloud a's keypoints; b must not be empty."""
+    moved = transform_points(np.asarray(T_b_a, np.float64), np.asarray(kp_a, np.float64))
+    kp_b64 = np.asarray(kp_b, np.float64)
+    counterpart, _ = cKDTree(kp_b64).query(moved)
+    nn_b = squared_distances(desc_a, desc_b).argmin(1)
+    error = np.linalg.norm(moved - kp_b64[nn_b], axis=1)
+    return KeypointOutcomes(counterpart < radius, error < radius, error, nn_b)
+
+
 def match_quality(
     kp_a: F, desc_a: F, kp_b: F, desc_b: F, T_b_a: F, radius: float = 0.6
 ) -> MatchQuality:
@@ -46,18 +68,12 @@ def match_quality(
     if len(kp_a) == 0 or len(kp_b) == 0:
         nan = float("nan")
         return MatchQuality(nan, nan, 0, nan)
-    moved = transform_points(np.asarray(T_b_a, np.float64), kp_a)
-    kp_b64 = np.asarray(kp_b, np.float64)
-    nearest, _ = cKDTree(kp_b64).query(moved)
-    repeatable = nearest < radius
-    d2 = squared_distances(desc_a, desc_b)
-    nn_b = d2.argmin(1)
-    correct = np.linalg.norm(moved - kp_b64[nn_b], axis=1) < radius
-    nn_a = d2.argmin(0)
-    mutual = nn_a[nn_b] == np.arange(len(nn_b))
+    k = keypoint_outcomes(kp_a, desc_a, kp_b, desc_b, T_b_a, radius)
+    nn_a = squared_distances(desc_a, desc_b).argmin(0)
+    mutual = nn_a[k.nearest] == np.arange(len(k.nearest))
     return MatchQuality(
-        repeatability=_share(repeatable),
-        precision=_share(correct[repeatable]),
+        repeatability=_share(k.repeatable),
+        precision=_share(k.correct[k.repeatable]),
         mutual=int(mutual.sum()),
-        mutual_precision=_share(correct[mutual]),
+        mutual_precision=_share(k.correct[mutual]),
     )

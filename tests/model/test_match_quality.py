@@ -7,7 +7,7 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from gmld_logs.model.match_quality import match_quality, squared_distances
+from gmld_logs.model.match_quality import keypoint_outcomes, match_quality, squared_distances
 
 
 def _pose(rng: np.random.Generator) -> np.ndarray:
@@ -69,3 +69,21 @@ def test_squared_distances_match_the_direct_formula() -> None:
     a, b = rng.normal(size=(7, 5)), rng.normal(size=(4, 5))
     direct = ((a[:, None] - b[None]) ** 2).sum(-1)
     np.testing.assert_allclose(squared_distances(a, b), direct, atol=1e-12)
+
+
+def test_keypoint_outcomes_name_the_wrong_matches_and_how_far_off_they_land() -> None:
+    rng = np.random.default_rng(4)
+    kp_a = rng.uniform(-20, 20, (50, 3))
+    desc = rng.normal(size=(50, 16))
+    T = _pose(rng)
+    kp_b = _cloud_b(kp_a, T, np.arange(50))
+    desc_b = desc.copy()
+    desc_b[[0, 1]] = desc_b[[1, 0]]  # keypoints 0 and 1 swap descriptors
+    k = keypoint_outcomes(kp_a, desc, kp_b, desc_b, T)
+    assert k.repeatable.all()
+    assert not k.correct[0] and not k.correct[1] and k.correct[2:].all()
+    assert k.nearest[0] == 1 and k.nearest[1] == 0
+    np.testing.assert_allclose(k.error[0], np.linalg.norm(kp_a[0] - kp_a[1]), rtol=1e-9)
+    assert np.all(k.error[2:] < 1e-9)
+    q = match_quality(kp_a, desc, kp_b, desc_b, T)
+    assert q.precision == float(k.correct[k.repeatable].mean())
