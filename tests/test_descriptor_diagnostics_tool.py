@@ -43,7 +43,7 @@ def test_ceiling_share_counts_overhead_horizontal_surfaces(tool: ModuleType) -> 
 def test_surface_variation_tells_a_plane_from_scattered_points(tool: ModuleType) -> None:
     rng = np.random.default_rng(1)
     floor = _plane(rng, 20000, 2, -1.7)
-    bush = rng.uniform(-1.5, 1.5, (4000, 3)) + [5.0, 5.0, 0.0]
+    bush = rng.uniform(-1.5, 1.5, (4000, 3)) + np.array([5.0, 5.0, 0.0])
     cloud = np.concatenate([floor, bush]).astype(np.float32)
     v = tool.surface_variation(cloud, np.array([[-5.0, -5.0, -1.7], [5.0, 5.0, 0.0]]))
     assert v[0] < 0.002  # a plane: no spread along its normal
