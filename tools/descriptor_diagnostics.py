@@ -140,22 +140,28 @@ def best_inlier_ratio(
     return correspondence_inlier_ratio(src, dst, torch.from_numpy(T_b_a), RADIUS)
 
 
-def self_pair(
+Described = tuple[np.ndarray, np.ndarray]
+
+
+def self_pair_described(
     features: Features, points: np.ndarray, rng: np.random.Generator
-) -> tuple[float, float]:
-    """Repeatability and precision of a cloud against a yawed, shifted random half of itself."""
+) -> tuple[np.ndarray, Described, Described]:
+    """``(T_b_a, a, b)``: a cloud and a random half of it turned by a random yaw, shifted 2 m."""
     yaw = rng.uniform(-np.pi, np.pi)
     T = np.eye(4)
     T[:2, :2] = [[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]]
     T[:2, 3] = 2.0 * np.array([np.cos(yaw), np.sin(yaw)])
     half = points[rng.random(len(points)) < 0.5]
-    kp_a, f_a = features(points)
-    kp_b, f_b = features(transform_points(T, half).astype(np.float32))
+    return T, features(points), features(transform_points(T, half).astype(np.float32))
+
+
+def self_pair(
+    features: Features, points: np.ndarray, rng: np.random.Generator
+) -> tuple[float, float]:
+    """Repeatability and precision of a cloud against a yawed, shifted random half of itself."""
+    T, (kp_a, f_a), (kp_b, f_b) = self_pair_described(features, points, rng)
     q = match_quality(kp_a, f_a, kp_b, f_b, T, RADIUS)
     return q.repeatability, q.precision
-
-
-Described = tuple[np.ndarray, np.ndarray]
 
 
 def described_pairs(
@@ -206,24 +212,37 @@ def diagnose(
     return out
 
 
+def band_values(by: str, points: np.ndarray, keypoints: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """What ``--by`` bands each keypoint by: its range, its surface variation, the pair's turn."""
+    if by == "range":
+        return np.linalg.norm(keypoints, axis=1)
+    if by == "variation":
+        return surface_variation(points, keypoints)
+    return np.full(len(keypoints), turn_deg(T))
+
+
 def keypoint_bands(
     keyframes: pl.DataFrame, features: Features, max_pairs: int, level: bool, by: str
-) -> list[tuple]:
-    """:func:`banded` rows of the repeatable keypoints of the first cloud of every pair."""
+) -> tuple[list[tuple], list[tuple]]:
+    """:func:`banded` rows of the repeatable keypoints of the first cloud of every pair, and of
+    the self pairs of every 8th of the described keyframes (as in :func:`diagnose`)."""
     clouds = clouds_of(keyframes["points"])
-    values, outcomes = [], []
-    pairs = described_pairs(keyframes, features, max_pairs, level)
-    for i, _, T, (kp_a, f_a), (kp_b, f_b) in pairs:
-        k = keypoint_outcomes(kp_a, f_a, kp_b, f_b, T, RADIUS)
-        if by == "range":
-            value = np.linalg.norm(kp_a, axis=1)
-        elif by == "variation":
-            value = surface_variation(clouds[i], kp_a)
-        else:
-            value = np.full(len(kp_a), turn_deg(T))
-        values.append(value[k.repeatable])
-        outcomes.append(np.column_stack([k.correct, k.error])[k.repeatable])
-    return banded(np.concatenate(values), np.concatenate(outcomes), BANDS[by])
+    rows: dict[str, tuple[list, list]] = {"pairs": ([], []), "self": ([], [])}
+
+    def add(kind: str, i: int, T: np.ndarray, a: Described, b: Described) -> None:
+        k = keypoint_outcomes(a[0], a[1], b[0], b[1], T, RADIUS)
+        rows[kind][0].append(band_values(by, clouds[i], a[0], T)[k.repeatable])
+        rows[kind][1].append(np.column_stack([k.correct, k.error])[k.repeatable])
+
+    described = set()
+    for i, j, T, a, b in described_pairs(keyframes, features, max_pairs, level):
+        described |= {i, j}
+        add("pairs", i, T, a, b)
+    rng = np.random.default_rng(0)
+    for k in sorted(described)[:: max(1, len(described) // 8)]:
+        add("self", k, *self_pair_described(features, clouds[k], rng))
+    pairs, own = (banded(np.concatenate(v), np.concatenate(o), BANDS[by]) for v, o in rows.values())
+    return pairs, own
 
 
 def main() -> None:
@@ -241,16 +260,17 @@ def main() -> None:
     if args.by:
         print(
             f"| data | {args.by} band | share of repeatable keypoints | precision "
-            "| median error of the nearest neighbour (m) |"
+            "| median error of the nearest neighbour (m) | self pair: share / precision |"
         )
-        print("|---|---|---|---|---|")
+        print("|---|---|---|---|---|---|")
         for name, keyframes in sets:
-            bands = keypoint_bands(
+            bands, selfs = keypoint_bands(
                 keyframes, features, args.max_pairs, args.level == "truth", args.by
             )
-            for lo, hi, share, precision, error in bands:
+            for (lo, hi, share, precision, error), own in zip(bands, selfs, strict=True):
                 print(
-                    f"| {name} | {lo:g}-{hi:g} | {share:.2f} | {precision:.3f} | {error:.2f} |",
+                    f"| {name} | {lo:g}-{hi:g} | {share:.2f} | {precision:.3f} | {error:.2f} "
+                    f"| {own[2]:.2f} / {own[3]:.3f} |",
                     flush=True,
                 )
         return
