@@ -1,7 +1,7 @@
 """Make the simulated training and validation data: simulate, then ingest, per (world, seed).
 
 Usage: .venv/bin/python tools/make_training_data.py --out data/train [--split train|val]
-       [--sensor hdl64|os0_128|os1_64|vlp16]
+       [--sensor hdl64|os0_64|os0_128|os1_64|vlp16] [--sensor-tilt DEG]
 Each entry lands in OUT/<world>-<seed>/{sim,work} (OUT/<world>-<seed>-<sensor> for a sensor other
 than the HDL-64E): the logs with their ground truth, and the ingested tables that `gmld train`
 reads. Validation uses worlds and seeds not trained on.
@@ -41,8 +41,12 @@ def main() -> None:
     parser.add_argument("--max-keyframes", type=int, default=None)
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--sensor", choices=sorted(SENSORS), default="hdl64")
+    parser.add_argument(
+        "--sensor-tilt", type=float, default=0.0, help="hand-held median tilt (deg)"
+    )
     args = parser.parse_args()
     suffix = "" if args.sensor == "hdl64" else f"-{args.sensor}"
+    suffix += f"-tilt{args.sensor_tilt:g}" if args.sensor_tilt else ""
     for world, seed in SPLITS[args.split]:
         root = args.out / f"{world}-{seed}{suffix}"
         if (root / "work" / "sessions").is_dir():
@@ -56,6 +60,7 @@ def main() -> None:
             procedural_length_m=args.length,
             sessions=args.sessions,
             sensor=args.sensor,
+            sensor_tilt_deg=args.sensor_tilt,
             voxel_m=0.3,
             max_keyframes=args.max_keyframes,
             workers=args.workers,

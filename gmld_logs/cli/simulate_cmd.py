@@ -20,7 +20,7 @@ def simulate(
         str, typer.Option(help="kitti00, procedural, or a TUM/KITTI pose file.")
     ] = "kitti00",
     sessions: Annotated[int, typer.Option(help="Number of overlapping sessions.")] = 4,
-    sensor: Annotated[str, typer.Option(help="hdl64, os0_128, os1_64 or vlp16.")] = "hdl64",
+    sensor: Annotated[str, typer.Option(help="hdl64, os0_64, os0_128, os1_64 or vlp16.")] = "hdl64",
     fmt: Annotated[
         str, typer.Option("--format", help="mcap, ros2-sqlite3, ros2-mcap or ros1.")
     ] = "mcap",
@@ -38,6 +38,9 @@ def simulate(
     drift_yaw: Annotated[
         float, typer.Option(help="Heading random walk of the odometry, deg per sqrt(m).")
     ] = 0.06,
+    sensor_tilt: Annotated[
+        float, typer.Option(help="Hand-held: median random roll/pitch tilt per keyframe (deg).")
+    ] = 0.0,
     workers: Annotated[int, typer.Option(help="Processes.")] = 2,
 ) -> int:
     """Ray-cast a LiDAR along a drive through a procedural world and write one log per session.
@@ -68,6 +71,7 @@ def simulate(
             max_keyframes=max_keyframes,
             drift_translation_frac=drift,
             drift_yaw_deg_per_sqrt_m=drift_yaw,
+            sensor_tilt_deg=sensor_tilt,
             workers=workers,
         )
     except ValidationError as err:

@@ -13,7 +13,16 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["SENSORS", "LidarSensor", "hdl64", "os0_128", "os1_64", "ray_directions", "vlp16"]
+__all__ = [
+    "SENSORS",
+    "LidarSensor",
+    "hdl64",
+    "os0_64",
+    "os0_128",
+    "os1_64",
+    "ray_directions",
+    "vlp16",
+]
 
 
 @dataclass(frozen=True)
@@ -86,6 +95,10 @@ os0_128 = LidarSensor(
     dropout=0.02,
 )
 
+# The same field with half the beams (an OS0-64 class sensor, 1.4 deg apart): the real BALM
+# scans' elevations fall on 64 rings about 1.4 deg apart (docs/model.md, session 17).
+os0_64 = dataclasses.replace(os0_128, name="os0_64", elevations_deg=_linspace(45.0, -45.0, 64))
+
 vlp16 = LidarSensor(
     name="vlp16",
     elevations_deg=_linspace(15.0, -15.0, 16),
@@ -98,6 +111,7 @@ vlp16 = LidarSensor(
 
 SENSORS: dict[str, LidarSensor] = {
     "hdl64": hdl64,
+    "os0_64": os0_64,
     "os0_128": os0_128,
     "os1_64": os1_64,
     "vlp16": vlp16,

@@ -23,6 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from numpy.typing import NDArray
 from pydantic import BaseModel, ConfigDict, Field
+from scipy.spatial.transform import Rotation
 
 from gmld_logs.config import package_versions
 from gmld_logs.errors import ConfigError, OutputError
@@ -60,7 +61,7 @@ class SimulateOptions(BaseModel):
     aliasing: bool = Field(False, description="Repeated identical blocks along the roads.")
     trajectory: str = Field("kitti00", description="kitti00, procedural, or a TUM/KITTI file.")
     sessions: int = Field(4, ge=1)
-    sensor: Literal["hdl64", "os0_128", "os1_64", "vlp16"] = "hdl64"
+    sensor: Literal["hdl64", "os0_64", "os0_128", "os1_64", "vlp16"] = "hdl64"
     format: Literal["mcap", "ros2-sqlite3", "ros2-mcap", "ros1"] = "mcap"
     seed: int = 0
     keyframe_spacing_m: float = Field(2.0, gt=0, description="Distance between keyframes.")
@@ -74,6 +75,12 @@ class SimulateOptions(BaseModel):
     max_keyframes: int | None = Field(None, gt=1, description="Cap per session (small demos).")
     procedural_length_m: float = Field(3000.0, gt=100)
     sensor_height_m: float = Field(1.73, gt=0)
+    sensor_tilt_deg: float = Field(
+        0.0,
+        ge=0,
+        lt=60,
+        description="Hand-held sensor: median tilt (deg) of a random roll and pitch per keyframe.",
+    )
     overlap_m: float = Field(80.0, gt=0)
     drift_translation_frac: float = Field(0.007, ge=0)
     drift_yaw_deg_per_sqrt_m: float = Field(0.06, ge=0)
@@ -151,6 +158,29 @@ def on_ground(world: World, T_world_base: NDArray[np.float64]) -> NDArray[np.flo
     return out
 
 
+def tilted(
+    T_world_base: NDArray[np.float64],
+    T_base_sensor: NDArray[np.float64],
+    median_deg: float,
+    rng: np.random.Generator,
+) -> NDArray[np.float64]:
+    """Base poses turned about the sensor by a random roll and pitch per pose.
+
+    Roll and pitch are independent normals whose tilt (the angle of the sensor's z axis from the
+    level one) has median ``median_deg`` (a Rayleigh distribution). The sensor stays where it was
+    and the base turns with it, so the static extrinsic still holds: a hand-held scanner.
+    """
+    if median_deg == 0:
+        return T_world_base
+    sigma = median_deg / np.sqrt(2.0 * np.log(2.0))
+    roll_pitch = rng.normal(0.0, sigma, (len(T_world_base), 2))
+    R = Rotation.from_euler("xy", roll_pitch, degrees=True).as_matrix()
+    T_sensor_turn = np.tile(np.eye(4), (len(T_world_base), 1, 1))
+    T_sensor_turn[:, :3, :3] = R
+    T_world_sensor = T_world_base @ T_base_sensor @ T_sensor_turn
+    return T_world_sensor @ np.linalg.inv(T_base_sensor)
+
+
 def session_poses(plan: SessionPlan, options: SimulateOptions) -> Trajectory:
     """The session's ground-truth base poses at keyframes (or every 10 Hz scan)."""
     traj = plan.trajectory
@@ -182,8 +212,13 @@ def _write_session(
     )
     plan = _plans(options, source)[index]
     traj = session_poses(plan, options)
-    T_world_base = on_ground(world, traj.T_world_base)
     T_base_sensor = sensor_extrinsic(options.sensor_height_m)
+    T_world_base = tilted(
+        on_ground(world, traj.T_world_base),
+        T_base_sensor,
+        options.sensor_tilt_deg,
+        np.random.default_rng([options.seed, index, 3]),
+    )
     T_world_sensor = T_world_base @ T_base_sensor
     drift = DriftModel(
         translation_frac=options.drift_translation_frac,

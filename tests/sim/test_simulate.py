@@ -182,3 +182,40 @@ def test_cli_simulate_then_inspect(tmp_path: Path, capsys: pytest.CaptureFixture
     report = json.loads(capsys.readouterr().out)[0]
     assert report["ingest"]["points_topic"] == "/lidar/points"
     assert {t["name"]: t["count"] for t in report["topics"]}["/odometry"] == 3
+
+
+def test_tilted_poses_keep_the_sensor_in_place_and_tilt_by_the_median_asked() -> None:
+    from gmld_logs.sim.simulate import sensor_extrinsic, tilted
+
+    rng = np.random.default_rng(0)
+    base = np.tile(np.eye(4), (4000, 1, 1))
+    base[:, :2, 3] = rng.uniform(-50, 50, (4000, 2))
+    extrinsic = sensor_extrinsic(1.73)
+    out = tilted(base, extrinsic, 10.0, np.random.default_rng(1))
+    sensor_before, sensor_after = base @ extrinsic, out @ extrinsic
+    np.testing.assert_allclose(sensor_after[:, :3, 3], sensor_before[:, :3, 3], atol=1e-9)
+    tilt = np.degrees(np.arccos(np.clip(sensor_after[:, 2, 2], -1, 1)))
+    assert 9.5 < np.median(tilt) < 10.5
+    assert tilted(base, extrinsic, 0.0, np.random.default_rng(1)) is base
+
+
+def test_a_hand_held_sensor_scans_from_its_tilted_pose(tmp_path: Path) -> None:
+    options = SimulateOptions(  # type: ignore[arg-type]
+        **{**SMALL, "sensor": "os0_64", "max_keyframes": 3, "sensor_tilt_deg": 15.0}
+    )
+    outputs = simulate(options, tmp_path / "sim")
+    ingest_log(outputs[0].log, tmp_path / "work")
+    kf = pl.read_parquet(tmp_path / "work" / "keyframes" / "session_0.parquet")
+    gt = _truth(tmp_path / "sim").filter(pl.col("session") == "session_0").sort("keyframe")
+    source = procedural_road_network(options.seed, length=options.procedural_length_m)
+    world = build_world(options.world, road_polylines(source), options.seed)
+    import open3d as o3d
+
+    T = from_translation_quaternion(
+        gt.select("x", "y", "z").to_numpy(), gt.select("qx", "qy", "qz", "qw").to_numpy()
+    )
+    assert np.degrees(np.arccos(T[:, 2, 2])).max() > 5.0  # the truth carries the tilt ...
+    for row, pts in enumerate(kf["points"].to_list()):
+        p = np.asarray(pts) @ T[row, :3, :3].T + T[row, :3, 3]
+        d = world.scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
+        assert np.quantile(d, 0.99) < 0.12  # ... and the points placed by it land on the world

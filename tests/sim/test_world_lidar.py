@@ -16,6 +16,7 @@ from gmld_logs.sim.sensors import (
     SENSORS,
     LidarSensor,
     hdl64,
+    os0_64,
     os0_128,
     os1_64,
     ray_directions,
@@ -256,6 +257,7 @@ def test_urban_facades_are_not_flat() -> None:
     [
         (hdl64, 64, 2.0, -24.9, 2083),
         (os1_64, 64, 16.6, -16.6, 1024),
+        (os0_64, 64, 45.0, -45.0, 1024),
         (os0_128, 128, 45.0, -45.0, 1024),
         (vlp16, 16, 15.0, -15.0, 1800),
     ],
