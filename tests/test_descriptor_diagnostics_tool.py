@@ -67,3 +67,30 @@ def test_turn_deg_is_the_rotation_angle(tool: ModuleType) -> None:
     T[:3, :3] = Rotation.from_rotvec(np.radians(70.0) * np.array([0.6, 0.0, 0.8])).as_matrix()
     assert tool.turn_deg(T) == pytest.approx(70.0)
     assert tool.turn_deg(np.eye(4)) == 0.0
+
+
+def test_sequential_pairs_stay_in_their_session_in_time_order(tool: ModuleType) -> None:
+    import polars as pl
+
+    T = np.tile(np.eye(4), (7, 1, 1))
+    T[:, 0, 3] = np.arange(7.0)  # sensor k at x = k
+    keyframes = pl.DataFrame(
+        {
+            "session": ["b", "a", "a", "b", "a", "b", "a"],
+            "stamp_ns": [30, 40, 10, 10, 20, 20, 30],
+            "T_world_sensor": T.reshape(7, 16),
+        },
+        schema_overrides={"T_world_sensor": pl.Array(pl.Float64, 16)},
+    )
+    pairs = tool.sequential_pairs(keyframes, 1)
+    # session a in time order: rows 2, 4, 6, 1; session b: rows 3, 5, 0
+    assert list(zip(pairs["i"], pairs["j"], strict=True)) == [
+        (2, 4),
+        (4, 6),
+        (6, 1),
+        (3, 5),
+        (5, 0),
+    ]
+    T_j_i = np.asarray(pairs["T_j_i"].to_list()).reshape(-1, 4, 4)
+    np.testing.assert_allclose(T_j_i[0][:3, 3], [2 - 4, 0, 0])  # x_i - x_j in j's frame
+    assert tool.sequential_pairs(keyframes, 3).height == 1  # only a: 2 -> 1

@@ -2,7 +2,7 @@
 
 Usage: .venv/bin/python tools/descriptor_diagnostics.py [--model PATH] [--sim data/val ...]
        [--balm DIR] [--max-pairs 30] [--level none|truth] [--features descriptors|backbone]
-       [--by range|variation|turn]
+       [--by range|variation|turn] [--gap D]
 Takes `tools/eval_registration.py`'s pairs (within 5 m, the same sample) and prints per data set,
 as a Markdown table: keypoints per cloud; repeatability (share of the first cloud's keypoints
 with a keypoint of the second within 0.6 m under the true pose); precision (of those, the share
@@ -20,6 +20,8 @@ their precision and the median distance from a keypoint's true position to its d
 nearest neighbour: bands of the keypoint's range from its sensor (m), of the surface variation
 of its 20 nearest 0.3 m voxels (smallest covariance eigenvalue over their sum: 0 on a plane,
 1/3 for scattered points such as foliage), or of the pair's relative rotation (deg).
+`--gap D` takes, instead of the benchmark pairs, pairs of keyframes D apart in one session
+(sampled the same way): scans taken seconds apart, against revisits.
 """
 
 from __future__ import annotations
@@ -164,13 +166,29 @@ def self_pair(
     return q.repeatability, q.precision
 
 
+def sequential_pairs(keyframes: pl.DataFrame, gap: int) -> pl.DataFrame:
+    """``i, j, T_j_i`` of every keyframe ``i`` and the one ``gap`` later in its session."""
+    T = transforms_of(keyframes["T_world_sensor"])
+    order = keyframes.with_row_index("row").sort("session", "stamp_ns")
+    rows = order["row"].to_numpy().astype(np.int64)
+    sessions = order["session"].to_numpy()
+    same = sessions[gap:] == sessions[:-gap]
+    i, j = rows[:-gap][same], rows[gap:][same]
+    T_j_i = np.linalg.inv(T[j]) @ T[i]
+    return pl.DataFrame(
+        {"i": i, "j": j, "T_j_i": T_j_i.reshape(-1, 16)},
+        schema={"i": pl.Int64, "j": pl.Int64, "T_j_i": pl.Array(pl.Float64, 16)},
+    )
+
+
 def described_pairs(
-    keyframes: pl.DataFrame, features: Features, max_pairs: int, level: bool
+    keyframes: pl.DataFrame, features: Features, max_pairs: int, level: bool, gap: int = 0
 ) -> Iterator[tuple[int, int, np.ndarray, Described, Described]]:
     """``(i, j, T_j_i, (keypoints, features) of i, ... of j)`` for the data set's sampled
     pairs; each keyframe is described once."""
     T_world = transforms_of(keyframes["T_world_sensor"])
-    pairs = sample_pairs(benchmark_pairs(keyframes), max_pairs)
+    candidates = sequential_pairs(keyframes, gap) if gap else benchmark_pairs(keyframes)
+    pairs = sample_pairs(candidates, max_pairs)
     clouds = clouds_of(keyframes["points"])
     cache: dict[int, Described] = {}
     for i, j, T_flat in pairs.select("i", "j", "T_j_i").iter_rows():
@@ -186,13 +204,14 @@ def diagnose(
     max_pairs: int,
     level: bool,
     crop_radius: float | None,
+    gap: int = 0,
 ) -> dict[str, float]:
     """Mean figures over the data set's sampled pairs."""
     clouds = clouds_of(keyframes["points"])
     described: dict[int, Described] = {}
     rng = np.random.default_rng(0)
     rows, selfs = [], []
-    pairs = described_pairs(keyframes, features, max_pairs, level)
+    pairs = described_pairs(keyframes, features, max_pairs, level, gap)
     for i, j, T, (kp_a, f_a), (kp_b, f_b) in pairs:
         described[i], described[j] = (kp_a, f_a), (kp_b, f_b)
         q = match_quality(kp_a, f_a, kp_b, f_b, T, RADIUS)
@@ -222,7 +241,7 @@ def band_values(by: str, points: np.ndarray, keypoints: np.ndarray, T: np.ndarra
 
 
 def keypoint_bands(
-    keyframes: pl.DataFrame, features: Features, max_pairs: int, level: bool, by: str
+    keyframes: pl.DataFrame, features: Features, max_pairs: int, level: bool, by: str, gap: int = 0
 ) -> tuple[list[tuple], list[tuple]]:
     """:func:`banded` rows of the repeatable keypoints of the first cloud of every pair, and of
     the self pairs of every 8th of the described keyframes (as in :func:`diagnose`)."""
@@ -235,7 +254,7 @@ def keypoint_bands(
         rows[kind][1].append(np.column_stack([k.correct, k.error])[k.repeatable])
 
     described = set()
-    for i, j, T, a, b in described_pairs(keyframes, features, max_pairs, level):
+    for i, j, T, a, b in described_pairs(keyframes, features, max_pairs, level, gap):
         described |= {i, j}
         add("pairs", i, T, a, b)
     rng = np.random.default_rng(0)
@@ -253,6 +272,7 @@ def main() -> None:
     parser.add_argument("--level", choices=["none", "truth"], default="none")
     parser.add_argument("--features", choices=["descriptors", "backbone"], default="descriptors")
     parser.add_argument("--by", choices=sorted(BANDS), default=None)
+    parser.add_argument("--gap", type=int, default=0, help="pairs D keyframes apart")
     args = parser.parse_args()
     describer = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
     features = Features(describer, backbone=args.features == "backbone")
@@ -265,7 +285,7 @@ def main() -> None:
         print("|---|---|---|---|---|---|")
         for name, keyframes in sets:
             bands, selfs = keypoint_bands(
-                keyframes, features, args.max_pairs, args.level == "truth", args.by
+                keyframes, features, args.max_pairs, args.level == "truth", args.by, args.gap
             )
             for (lo, hi, share, precision, error), own in zip(bands, selfs, strict=True):
                 print(
@@ -281,9 +301,8 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for name, keyframes in sets:
-        r = diagnose(
-            keyframes, features, args.max_pairs, args.level == "truth", args.crop_radius or None
-        )
+        level, crop = args.level == "truth", args.crop_radius or None
+        r = diagnose(keyframes, features, args.max_pairs, level, crop, args.gap)
         print(
             f"| {name} | {r['pairs']} | {r['keypoints']:.0f} | {r['repeatability']:.3f} "
             f"| {r['precision']:.3f} | {r['mutual']:.0f} | {r['mutual_precision']:.3f} "
