@@ -21,6 +21,15 @@ def _cloud_b(kp_a: np.ndarray, T_b_a: np.ndarray, order: np.ndarray) -> np.ndarr
     return (kp_a @ T_b_a[:3, :3].T + T_b_a[:3, 3])[order]
 
 
+def _same_keypoints(seed: int, n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``kp_a, desc, T_b_a, kp_b``: n keypoints seen again by b, in order, with 16-d descriptors."""
+    rng = np.random.default_rng(seed)
+    kp_a = rng.uniform(-20, 20, (n, 3))
+    desc = rng.normal(size=(n, 16))
+    T = _pose(rng)
+    return kp_a, desc, T, _cloud_b(kp_a, T, np.arange(n))
+
+
 def test_distinct_descriptors_of_the_same_keypoints_match_every_one() -> None:
     rng = np.random.default_rng(0)
     kp_a = rng.uniform(-20, 20, (200, 3))
@@ -46,11 +55,7 @@ def test_descriptors_unrelated_to_the_keypoints_match_about_by_chance() -> None:
 
 
 def test_repeatability_counts_only_keypoints_with_a_counterpart() -> None:
-    rng = np.random.default_rng(2)
-    kp_a = rng.uniform(-20, 20, (100, 3))
-    desc = rng.normal(size=(100, 16))
-    T = _pose(rng)
-    kp_b = _cloud_b(kp_a, T, np.arange(100))
+    kp_a, desc, T, kp_b = _same_keypoints(2, 100)
     kp_b[60:] += 5.0  # 40 keypoints of b moved far from their counterparts in a
     q = match_quality(kp_a, desc, kp_b, desc, T)
     assert q.repeatability <= 0.65 and q.repeatability >= 0.6
@@ -72,11 +77,7 @@ def test_squared_distances_match_the_direct_formula() -> None:
 
 
 def test_keypoint_outcomes_name_the_wrong_matches_and_how_far_off_they_land() -> None:
-    rng = np.random.default_rng(4)
-    kp_a = rng.uniform(-20, 20, (50, 3))
-    desc = rng.normal(size=(50, 16))
-    T = _pose(rng)
-    kp_b = _cloud_b(kp_a, T, np.arange(50))
+    kp_a, desc, T, kp_b = _same_keypoints(4, 50)
     desc_b = desc.copy()
     desc_b[[0, 1]] = desc_b[[1, 0]]  # keypoints 0 and 1 swap descriptors
     k = keypoint_outcomes(kp_a, desc, kp_b, desc_b, T)

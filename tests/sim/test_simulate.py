@@ -74,8 +74,11 @@ def test_same_seed_same_bytes_other_seed_other_bytes(tmp_path: Path) -> None:
     assert [o.clouds for o in a] == [o.clouds for o in b]
 
 
-def test_points_placed_by_truth_land_on_the_world(tmp_path: Path) -> None:
-    options = SimulateOptions(**{**SMALL, "sensor": "hdl64", "max_keyframes": 2})  # type: ignore[arg-type]
+def _distances_to_the_world(
+    tmp_path: Path, options: SimulateOptions
+) -> tuple[np.ndarray, list[np.ndarray]]:
+    """Session 0's true sensor poses, and per keyframe its points' distances to the world's
+    surfaces once placed by them."""
     outputs = simulate(options, tmp_path / "sim")
     ingest_log(outputs[0].log, tmp_path / "work")
     kf = pl.read_parquet(tmp_path / "work" / "keyframes" / "session_0.parquet")
@@ -84,14 +87,23 @@ def test_points_placed_by_truth_land_on_the_world(tmp_path: Path) -> None:
     world = build_world(options.world, road_polylines(source), options.seed)
     import open3d as o3d
 
+    T = from_translation_quaternion(
+        gt.select("x", "y", "z").to_numpy(), gt.select("qx", "qy", "qz", "qw").to_numpy()
+    )
+    distances = []
     for row, pts in enumerate(kf["points"].to_list()):
-        T = from_translation_quaternion(
-            gt.select("x", "y", "z").to_numpy()[row],
-            gt.select("qx", "qy", "qz", "qw").to_numpy()[row],
+        p = np.asarray(pts) @ T[row, :3, :3].T + T[row, :3, 3]
+        distances.append(
+            world.scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
         )
-        p = np.asarray(pts) @ T[:3, :3].T + T[:3, 3]
-        d = world.scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
-        assert len(p) > 50_000
+    return T, distances
+
+
+def test_points_placed_by_truth_land_on_the_world(tmp_path: Path) -> None:
+    options = SimulateOptions(**{**SMALL, "sensor": "hdl64", "max_keyframes": 2})  # type: ignore[arg-type]
+    _, distances = _distances_to_the_world(tmp_path, options)
+    for d in distances:
+        assert len(d) > 50_000
         assert np.quantile(d, 0.99) < 0.08  # range noise sigma 0.02 m along the ray
 
 
@@ -203,19 +215,7 @@ def test_a_hand_held_sensor_scans_from_its_tilted_pose(tmp_path: Path) -> None:
     options = SimulateOptions(  # type: ignore[arg-type]
         **{**SMALL, "sensor": "os0_64", "max_keyframes": 3, "sensor_tilt_deg": 15.0}
     )
-    outputs = simulate(options, tmp_path / "sim")
-    ingest_log(outputs[0].log, tmp_path / "work")
-    kf = pl.read_parquet(tmp_path / "work" / "keyframes" / "session_0.parquet")
-    gt = _truth(tmp_path / "sim").filter(pl.col("session") == "session_0").sort("keyframe")
-    source = procedural_road_network(options.seed, length=options.procedural_length_m)
-    world = build_world(options.world, road_polylines(source), options.seed)
-    import open3d as o3d
-
-    T = from_translation_quaternion(
-        gt.select("x", "y", "z").to_numpy(), gt.select("qx", "qy", "qz", "qw").to_numpy()
-    )
+    T, distances = _distances_to_the_world(tmp_path, options)
     assert np.degrees(np.arccos(T[:, 2, 2])).max() > 5.0  # the truth carries the tilt ...
-    for row, pts in enumerate(kf["points"].to_list()):
-        p = np.asarray(pts) @ T[row, :3, :3].T + T[row, :3, 3]
-        d = world.scene.compute_distance(o3d.core.Tensor(p.astype(np.float32))).numpy()
+    for d in distances:
         assert np.quantile(d, 0.99) < 0.12  # ... and the points placed by it land on the world
