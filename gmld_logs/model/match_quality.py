@@ -47,6 +47,7 @@ class KeypointOutcomes:
     correct: NDArray[np.bool_]  # its descriptor nearest neighbour in b lies within the radius
     error: NDArray[np.float64]  # distance from its true position to that nearest neighbour (m)
     nearest: NDArray[np.intp]  # index of that nearest neighbour in b
+    mutual: NDArray[np.bool_]  # that neighbour's own nearest neighbour in a is this keypoint
 
 
 def keypoint_outcomes(
@@ -56,9 +57,11 @@ def keypoint_outcomes(
     moved = transform_points(np.asarray(T_b_a, np.float64), np.asarray(kp_a, np.float64))
     kp_b64 = np.asarray(kp_b, np.float64)
     counterpart, _ = cKDTree(kp_b64).query(moved)
-    nn_b = squared_distances(desc_a, desc_b).argmin(1)
+    d2 = squared_distances(desc_a, desc_b)
+    nn_b, nn_a = d2.argmin(1), d2.argmin(0)
     error = np.linalg.norm(moved - kp_b64[nn_b], axis=1)
-    return KeypointOutcomes(counterpart < radius, error < radius, error, nn_b)
+    mutual = nn_a[nn_b] == np.arange(len(nn_b))
+    return KeypointOutcomes(counterpart < radius, error < radius, error, nn_b, mutual)
 
 
 def match_quality(
@@ -69,11 +72,9 @@ def match_quality(
         nan = float("nan")
         return MatchQuality(nan, nan, 0, nan)
     k = keypoint_outcomes(kp_a, desc_a, kp_b, desc_b, T_b_a, radius)
-    nn_a = squared_distances(desc_a, desc_b).argmin(0)
-    mutual = nn_a[k.nearest] == np.arange(len(k.nearest))
     return MatchQuality(
         repeatability=_share(k.repeatable),
         precision=_share(k.correct[k.repeatable]),
-        mutual=int(mutual.sum()),
-        mutual_precision=_share(k.correct[mutual]),
+        mutual=int(k.mutual.sum()),
+        mutual_precision=_share(k.correct[k.mutual]),
     )

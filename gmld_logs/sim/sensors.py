@@ -95,8 +95,8 @@ os0_128 = LidarSensor(
     dropout=0.02,
 )
 
-# The same field with half the beams (an OS0-64 class sensor, 1.4 deg apart): the real BALM
-# scans' elevations fall on 64 rings about 1.4 deg apart (docs/model.md, session 17).
+# The same field with half the beams (an OS0-64 class sensor, 1.43 deg apart): the real BALM
+# scans taken standing show rings 1.5 deg apart (tools/scan_rings.py; docs/model.md, session 17).
 os0_64 = dataclasses.replace(os0_128, name="os0_64", elevations_deg=_linspace(45.0, -45.0, 64))
 
 vlp16 = LidarSensor(

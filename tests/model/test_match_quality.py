@@ -84,6 +84,7 @@ def test_keypoint_outcomes_name_the_wrong_matches_and_how_far_off_they_land() ->
     assert k.repeatable.all()
     assert not k.correct[0] and not k.correct[1] and k.correct[2:].all()
     assert k.nearest[0] == 1 and k.nearest[1] == 0
+    assert k.mutual.all()  # a0 <-> b1 and a1 <-> b0 are each other's nearest
     np.testing.assert_allclose(k.error[0], np.linalg.norm(kp_a[0] - kp_a[1]), rtol=1e-9)
     assert np.all(k.error[2:] < 1e-9)
     q = match_quality(kp_a, desc, kp_b, desc_b, T)
