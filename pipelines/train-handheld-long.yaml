@@ -2,7 +2,7 @@
 # with session 17's run t (pipelines/train-handheld.yaml) from its step 750 to step 2,250 on the
 # same data and settings. The run directory starts as a copy of run t's:
 #   cp -r runs/cpu-t17 runs/cpu-u18
-# so the trainer resumes from run t's checkpoint (exact resume: the same as one longer run).
+# so the trainer resumes from run t's checkpoint (exact resume: as if run t had been configured for 2,250 steps).
 # See docs/model.md, "Session 18".
 train:
   model:
