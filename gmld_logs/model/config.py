@@ -37,6 +37,11 @@ class TrainConfig(BaseModel):
 
     model: ModelConfig = Field(default_factory=ModelConfig)
     train_data: list[Path] = Field(default_factory=lambda: [Path("data/train")])
+    train_data_repeats: list[int] | None = Field(
+        None,
+        description="One per train_data path: its pairs are drawn this many times as often "
+        "(default 1 each).",
+    )
     val_data: list[Path] = Field(default_factory=lambda: [Path("data/val")])
     out: Path = Path("runs/default")
     init_from: Path | None = Field(

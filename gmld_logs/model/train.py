@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -85,24 +85,36 @@ def load_pairs(
     max_distance: float,
     min_overlap: float,
     announce: Callable[[str], None] | None = None,
+    repeats: Sequence[int] | None = None,
 ) -> PairSet:
     """Pairs of every data root: training pairs (by overlap) or evaluation pairs (within 5 m).
 
     ``announce`` is told before a root's pairs are mined (slow the first time: minutes per
-    thousand keyframes); later loads read them from the root's cache."""
+    thousand keyframes); later loads read them from the root's cache. ``repeats`` (one per
+    path, default 1) lists each path's pairs that many times, so they are drawn that many
+    times as often."""
+    if repeats is None:
+        repeats = [1] * len(paths)
+    if len(repeats) != len(paths) or min(repeats, default=1) < 1:
+        raise StageError(
+            f"train_data_repeats {list(repeats)}: give one whole number >= 1 per train_data path "
+            f"({len(paths)})"
+        )
     clouds: list[np.ndarray] = []
     tables = []
-    for root in find_roots(paths):
-        found, pairs = _pairs_of_root(
-            root,
-            evaluation=evaluation,
-            max_distance=max_distance,
-            min_overlap=min_overlap,
-            announce=announce,
-        )
-        offset = len(clouds)
-        clouds += found
-        tables.append(pairs.with_columns(pl.col("i") + offset, pl.col("j") + offset))
+    for path, times in zip(paths, repeats, strict=True):
+        for root in find_roots([path]):
+            found, pairs = _pairs_of_root(
+                root,
+                evaluation=evaluation,
+                max_distance=max_distance,
+                min_overlap=min_overlap,
+                announce=announce,
+            )
+            offset = len(clouds)
+            clouds += found
+            shifted = pairs.with_columns(pl.col("i") + offset, pl.col("j") + offset)
+            tables += [shifted] * times
     return PairSet(clouds, pl.concat(tables))
 
 
@@ -298,6 +310,7 @@ class Trainer:
             max_distance=cfg.pair_max_distance,
             min_overlap=cfg.pair_min_overlap,
             announce=announce,
+            repeats=cfg.train_data_repeats,
         )
         val = (
             load_pairs(

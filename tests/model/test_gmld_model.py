@@ -201,3 +201,25 @@ def test_validated_steps_keep_their_weights(data_root: Path, tmp_path: Path) -> 
     off.validate = lambda data, limit: {}  # type: ignore[method-assign]
     off.run()
     assert not (tmp_path / "off" / "validated").exists()
+
+
+def test_train_data_repeats_draw_a_path_more_often(data_root: Path, tmp_path: Path) -> None:
+    from gmld_logs.errors import StageError
+    from gmld_logs.model.train import load_pairs
+
+    other = tmp_path / "other" / data_root.name
+    shutil.copytree(data_root, other)
+    kw = {"evaluation": False, "max_distance": 4.0, "min_overlap": 0.3}
+    once = load_pairs([data_root, other], **kw)  # type: ignore[arg-type]
+    weighted = load_pairs([data_root, other], repeats=[1, 3], **kw)  # type: ignore[arg-type]
+    n = once.pairs.height // 2
+    assert n > 0 and len(weighted.clouds) == len(once.clouds)
+    assert weighted.pairs.height == 4 * n
+    # the first path's pairs once, then the second's three times, indices into its own clouds
+    assert weighted.pairs.head(n).equals(once.pairs.head(n))
+    for k in range(1, 4):
+        assert weighted.pairs.slice(k * n, n).equals(once.pairs.tail(n))
+    with pytest.raises(StageError, match="one whole number >= 1 per train_data path"):
+        load_pairs([data_root, other], repeats=[1], **kw)  # type: ignore[arg-type]
+    with pytest.raises(StageError, match="train_data_repeats"):
+        load_pairs([data_root, other], repeats=[1, 0], **kw)  # type: ignore[arg-type]
