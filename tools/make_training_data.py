@@ -2,6 +2,7 @@
 
 Usage: .venv/bin/python tools/make_training_data.py --out data/train [--split train|val]
        [--sensor hdl64|os0_64|os0_128|os1_64|vlp16] [--sensor-tilt DEG]
+       [--sweeps N [--sweep-wobble DEG]]
 Each entry lands in OUT/<world>-<seed>/{sim,work} (OUT/<world>-<seed>-<sensor> for a sensor other
 than the HDL-64E): the logs with their ground truth, and the ingested tables that `gmld train`
 reads. Validation uses worlds and seeds not trained on.
@@ -44,9 +45,14 @@ def main() -> None:
     parser.add_argument(
         "--sensor-tilt", type=float, default=0.0, help="hand-held median tilt (deg)"
     )
+    parser.add_argument("--sweeps", type=int, default=1, help="sweeps accumulated per cloud")
+    parser.add_argument(
+        "--sweep-wobble", type=float, default=1.0, help="with --sweeps: shake per sweep (deg)"
+    )
     args = parser.parse_args()
     suffix = "" if args.sensor == "hdl64" else f"-{args.sensor}"
     suffix += f"-tilt{args.sensor_tilt:g}" if args.sensor_tilt else ""
+    suffix += f"-sweeps{args.sweeps}-wobble{args.sweep_wobble:g}" if args.sweeps > 1 else ""
     for world, seed in SPLITS[args.split]:
         root = args.out / f"{world}-{seed}{suffix}"
         if (root / "work" / "sessions").is_dir():
@@ -61,6 +67,8 @@ def main() -> None:
             sessions=args.sessions,
             sensor=args.sensor,
             sensor_tilt_deg=args.sensor_tilt,
+            sweeps=args.sweeps,
+            sweep_wobble_deg=args.sweep_wobble,
             voxel_m=0.3,
             max_keyframes=args.max_keyframes,
             workers=args.workers,

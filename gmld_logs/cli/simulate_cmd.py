@@ -41,6 +41,15 @@ def simulate(
     sensor_tilt: Annotated[
         float, typer.Option(help="Hand-held: median random roll/pitch tilt per keyframe (deg).")
     ] = 0.0,
+    sweeps: Annotated[
+        int,
+        typer.Option(
+            help="Hand-held: 10 Hz sweeps accumulated into each cloud (a de-skewed scan)."
+        ),
+    ] = 1,
+    sweep_wobble: Annotated[
+        float, typer.Option(help="With --sweeps: random turn of each earlier sweep (deg sigma).")
+    ] = 1.0,
     workers: Annotated[int, typer.Option(help="Processes.")] = 2,
 ) -> int:
     """Ray-cast a LiDAR along a drive through a procedural world and write one log per session.
@@ -72,6 +81,8 @@ def simulate(
             drift_translation_frac=drift,
             drift_yaw_deg_per_sqrt_m=drift_yaw,
             sensor_tilt_deg=sensor_tilt,
+            sweeps=sweeps,
+            sweep_wobble_deg=sweep_wobble,
             workers=workers,
         )
     except ValidationError as err:

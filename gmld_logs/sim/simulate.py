@@ -27,12 +27,14 @@ from scipy.spatial.transform import Rotation
 
 from gmld_logs.config import package_versions
 from gmld_logs.errors import ConfigError, OutputError
+from gmld_logs.geometry import se3
 from gmld_logs.geometry.se3 import to_translation_quaternion
 from gmld_logs.geometry.voxel import voxel_downsample
 from gmld_logs.io.log_writer import LogWriter
 from gmld_logs.io.messages import odometry_message, tf_message, transform_stamped
 from gmld_logs.io.pointcloud2 import encode_pointcloud2
 from gmld_logs.sim.odometry import DriftModel, simulate_odometry
+from gmld_logs.sim.sensors import LidarSensor
 from gmld_logs.sim.sessions import SessionPlan, session_overlaps, split_sessions
 from gmld_logs.sim.trajectory import (
     Trajectory,
@@ -80,6 +82,20 @@ class SimulateOptions(BaseModel):
         ge=0,
         lt=60,
         description="Hand-held sensor: median tilt (deg) of a random roll and pitch per keyframe.",
+    )
+    sweeps: int = Field(
+        1,
+        ge=1,
+        le=20,
+        description="Sweeps accumulated into each cloud: the keyframe's and the ones before it at "
+        "10 Hz, registered into its sensor frame by their true poses (a de-skewed scan).",
+    )
+    sweep_wobble_deg: float = Field(
+        1.0,
+        ge=0,
+        lt=30,
+        description="With sweeps > 1: each earlier sweep's sensor also turns by random roll, "
+        "pitch and yaw of this sigma (deg; a hand-held scanner's shake).",
     )
     overlap_m: float = Field(80.0, gt=0)
     drift_translation_frac: float = Field(0.007, ge=0)
@@ -174,11 +190,53 @@ def tilted(
         return T_world_base
     sigma = median_deg / np.sqrt(2.0 * np.log(2.0))
     roll_pitch = rng.normal(0.0, sigma, (len(T_world_base), 2))
-    R = Rotation.from_euler("xy", roll_pitch, degrees=True).as_matrix()
+    return turned_about_sensor(
+        T_world_base, T_base_sensor, Rotation.from_euler("xy", roll_pitch, degrees=True)
+    )
+
+
+def turned_about_sensor(
+    T_world_base: NDArray[np.float64], T_base_sensor: NDArray[np.float64], turn: Rotation
+) -> NDArray[np.float64]:
+    """Base poses after turning each sensor in place by ``turn`` (in the sensor frame)."""
     T_sensor_turn = np.tile(np.eye(4), (len(T_world_base), 1, 1))
-    T_sensor_turn[:, :3, :3] = R
+    T_sensor_turn[:, :3, :3] = turn.as_matrix()
     T_world_sensor = T_world_base @ T_base_sensor @ T_sensor_turn
     return T_world_sensor @ np.linalg.inv(T_base_sensor)
+
+
+SWEEP_PERIOD_NS = 100_000_000  # 10 Hz
+
+
+def sweep_poses(
+    world: World,
+    source: Trajectory,
+    T_world_base: NDArray[np.float64],
+    stamp_ns: int,
+    T_base_sensor: NDArray[np.float64],
+    options: SimulateOptions,
+    rng: np.random.Generator,
+) -> NDArray[np.float64]:
+    """``T_world_sensor`` of the sweeps accumulated into the cloud at ``stamp_ns``.
+
+    The first is the keyframe's own pose ``T_world_base`` (tilt included); the earlier ones
+    (10 Hz back in time, not before the drive's start) move with the drive, keep the
+    keyframe's tilt and add a random shake of ``options.sweep_wobble_deg`` each.
+    """
+    n = options.sweeps
+    back = stamp_ns - SWEEP_PERIOD_NS * np.arange(n, dtype=np.int64)
+    back = np.maximum(back, source.stamps_ns[0])
+    drive = on_ground(world, se3.interpolate(source.stamps_ns, source.T_world_base, back))
+    # the keyframe's tilt: its base pose relative to the level one at the same stamp
+    T_tilt = np.linalg.inv(drive[0]) @ T_world_base
+    T_sweeps = drive @ T_tilt
+    T_sweeps[0] = T_world_base
+    shake = rng.normal(0.0, options.sweep_wobble_deg, (n, 3))
+    shake[0] = 0.0
+    T_sweeps = turned_about_sensor(
+        T_sweeps, T_base_sensor, Rotation.from_euler("xyz", shake, degrees=True)
+    )
+    return T_sweeps @ T_base_sensor
 
 
 def session_poses(plan: SessionPlan, options: SimulateOptions) -> Trajectory:
@@ -252,6 +310,18 @@ def _write_session(
                 organized=options.organized,
             )
             xyz, intensity = sweep.xyz.reshape(-1, 3), sweep.intensity.reshape(-1)
+            if options.sweeps > 1:
+                xyz, intensity = _accumulated(
+                    world,
+                    sensor,
+                    plan.trajectory,
+                    T_world_base[k],
+                    int(stamp),
+                    T_base_sensor,
+                    options,
+                    (index, k),
+                    (xyz, intensity),
+                )
             if options.voxel_m is not None:
                 xyz, intensity = voxel_downsample(xyz, options.voxel_m, intensity)
             points += int(np.count_nonzero(np.isfinite(xyz[:, 0])))
@@ -276,6 +346,50 @@ def _write_session(
     return SessionOutput(plan.name, log, len(traj.stamps_ns), points, length), truth
 
 
+def _accumulated(
+    world: World,
+    sensor: LidarSensor,
+    source: Trajectory,
+    T_world_base: NDArray[np.float64],
+    stamp_ns: int,
+    T_base_sensor: NDArray[np.float64],
+    options: SimulateOptions,
+    key: tuple[int, int],
+    first: tuple[NDArray[np.float32], NDArray[np.float32]],
+) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
+    """The keyframe's sweep (``first``) and the ``options.sweeps - 1`` before it, in its frame."""
+    from gmld_logs.sim.lidar import scan
+
+    index, k = key
+    T_sweeps = sweep_poses(
+        world,
+        source,
+        T_world_base,
+        stamp_ns,
+        T_base_sensor,
+        options,
+        np.random.default_rng([options.seed, index, 4, k]),
+    )
+    T_key_world = np.linalg.inv(T_sweeps[0])
+    xyz, intensity = [first[0]], [first[1]]
+    for j in range(1, len(T_sweeps)):
+        earlier = scan(
+            world, T_sweeps[j], sensor, np.random.default_rng([options.seed, index, 5, k, j])
+        )
+        T = (T_key_world @ T_sweeps[j]).astype(np.float32)
+        moved = np.empty_like(earlier.xyz)
+        for a in range(3):  # element-wise, as in lidar._rays: a BLAS matmul stalls behind open3d
+            moved[:, a] = (
+                earlier.xyz[:, 0] * T[a, 0]
+                + earlier.xyz[:, 1] * T[a, 1]
+                + earlier.xyz[:, 2] * T[a, 2]
+                + T[a, 3]
+            )
+        xyz.append(moved)
+        intensity.append(earlier.intensity)
+    return np.concatenate(xyz), np.concatenate(intensity)
+
+
 def _plans(options: SimulateOptions, source: Trajectory) -> list[SessionPlan]:
     return split_sessions(source, options.sessions, options.seed, overlap_m=options.overlap_m)
 
@@ -288,6 +402,10 @@ def simulate(
     Everything is written into a hidden sibling directory first and renamed onto ``out`` at the
     end, so an interrupted simulation leaves nothing that looks complete.
     """
+    if options.organized and options.sweeps > 1:
+        raise ConfigError(
+            "--organized and --sweeps above 1 exclude each other: accumulated sweeps have no rows"
+        )
     if options.organized and options.voxel_m is not None:
         raise ConfigError(
             "--organized and --voxel exclude each other: a voxelised cloud has no rows"

@@ -14,6 +14,7 @@ from gmld_logs.errors import ConfigError, OutputError
 from gmld_logs.geometry.se3 import from_translation_quaternion, inverse
 from gmld_logs.ingest.options import IngestOptions
 from gmld_logs.ingest.session import ingest_log
+from gmld_logs.sim.sensors import SENSORS
 from gmld_logs.sim.simulate import SimulateOptions, simulate
 from gmld_logs.sim.trajectory import procedural_road_network, road_polylines
 from gmld_logs.sim.world import build_world
@@ -219,3 +220,52 @@ def test_a_hand_held_sensor_scans_from_its_tilted_pose(tmp_path: Path) -> None:
     assert np.degrees(np.arccos(T[:, 2, 2])).max() > 5.0  # the truth carries the tilt ...
     for d in distances:
         assert np.quantile(d, 0.99) < 0.12  # ... and the points placed by it land on the world
+
+
+def test_accumulated_sweeps_land_on_the_world_and_fill_in_the_rings(tmp_path: Path) -> None:
+    base = {**SMALL, "sensor": "os0_64", "max_keyframes": 3, "sensor_tilt_deg": 10.0}
+    one = SimulateOptions(**base)  # type: ignore[arg-type]
+    many = SimulateOptions(**{**base, "sweeps": 4, "sweep_wobble_deg": 1.5})  # type: ignore[arg-type]
+    T_one, single = _distances_to_the_world(tmp_path / "one", one)
+    T_many, accumulated = _distances_to_the_world(tmp_path / "many", many)
+    # the keyframe poses are the same; only the clouds gather the earlier sweeps
+    np.testing.assert_allclose(T_many, T_one, atol=1e-9)
+    for d1, d4 in zip(single, accumulated, strict=True):
+        assert len(d4) > 2.5 * len(d1)  # earlier sweeps add returns that one sweep lacks
+        assert np.quantile(d4, 0.99) < 0.12  # registered by their true poses: on the surfaces
+    # one sweep's far points lie on the beams' elevations; the shaken earlier sweeps fill between
+    beams = np.sort(np.asarray(SENSORS["os0_64"].elevations_deg))
+    for name, share_max, share_min in (("one", 1.01, 0.95), ("many", 0.6, 0.0)):
+        kf = pl.read_parquet(tmp_path / name / "work" / "keyframes" / "session_0.parquet")
+        for pts in kf["points"].to_list():
+            p = np.asarray(pts)
+            p = p[np.linalg.norm(p, axis=1) > 5.0]
+            elevation = np.degrees(np.arctan2(p[:, 2], np.linalg.norm(p[:, :2], axis=1)))
+            nearest = np.abs(elevation[:, None] - beams[None, :]).min(axis=1)
+            assert share_min <= np.mean(nearest < 0.05) <= share_max
+
+
+def test_sweep_poses_move_back_along_the_drive_and_shake() -> None:
+    from gmld_logs.sim.simulate import sensor_extrinsic, sweep_poses
+    from gmld_logs.sim.trajectory import Trajectory
+
+    stamps = np.arange(0, 11) * 1_000_000_000  # 1 m/s along x for 10 s
+    T = np.tile(np.eye(4), (11, 1, 1))
+    T[:, 0, 3] = np.arange(11.0)
+    drive = Trajectory(stamps, T)
+    world = build_world("urban", road_polylines(drive), 0)
+    extrinsic = sensor_extrinsic(1.73)
+    key = T[5].copy()
+    key[2, 3] = world.ground_height(key[None, :2, 3])[0]
+    options = SimulateOptions(sweeps=5, sweep_wobble_deg=2.0)
+    out = sweep_poses(
+        world, drive, key, 5_000_000_000, extrinsic, options, np.random.default_rng(0)
+    )
+    np.testing.assert_allclose(out[0], key @ extrinsic)
+    np.testing.assert_allclose(out[:, 0, 3], 5.0 - 0.1 * np.arange(5) - 0.3, atol=1e-6)
+    turns = np.degrees(
+        np.arccos(np.clip((np.trace(out[1:, :3, :3], axis1=1, axis2=2) - 1) / 2, -1, 1))
+    )
+    assert np.all(turns > 0.05) and np.all(turns < 10.0)
+    with pytest.raises(ConfigError, match="--organized and --sweeps"):
+        simulate(SimulateOptions(**{**SMALL, "sweeps": 2, "organized": True}), Path("unused"))  # type: ignore[arg-type]
