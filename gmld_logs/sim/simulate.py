@@ -210,7 +210,7 @@ SWEEP_PERIOD_NS = 100_000_000  # 10 Hz
 
 def sweep_poses(
     world: World,
-    source: Trajectory,
+    drive: Trajectory,
     T_world_base: NDArray[np.float64],
     stamp_ns: int,
     T_base_sensor: NDArray[np.float64],
@@ -225,11 +225,11 @@ def sweep_poses(
     """
     n = options.sweeps
     back = stamp_ns - SWEEP_PERIOD_NS * np.arange(n, dtype=np.int64)
-    back = np.maximum(back, source.stamps_ns[0])
-    drive = on_ground(world, se3.interpolate(source.stamps_ns, source.T_world_base, back))
+    back = np.maximum(back, drive.stamps_ns[0])
+    level = on_ground(world, se3.interpolate(drive.stamps_ns, drive.T_world_base, back))
     # the keyframe's tilt: its base pose relative to the level one at the same stamp
-    T_tilt = np.linalg.inv(drive[0]) @ T_world_base
-    T_sweeps = drive @ T_tilt
+    T_tilt = np.linalg.inv(level[0]) @ T_world_base
+    T_sweeps = level @ T_tilt
     T_sweeps[0] = T_world_base
     shake = rng.normal(0.0, options.sweep_wobble_deg, (n, 3))
     shake[0] = 0.0
@@ -311,16 +311,17 @@ def _write_session(
             )
             xyz, intensity = sweep.xyz.reshape(-1, 3), sweep.intensity.reshape(-1)
             if options.sweeps > 1:
-                xyz, intensity = _accumulated(
+                T_sweeps = sweep_poses(
                     world,
-                    sensor,
                     plan.trajectory,
                     T_world_base[k],
                     int(stamp),
                     T_base_sensor,
                     options,
-                    (index, k),
-                    (xyz, intensity),
+                    np.random.default_rng([options.seed, index, 4, k]),
+                )
+                xyz, intensity = _accumulated(
+                    world, sensor, T_sweeps, (xyz, intensity), [options.seed, index, 5, k]
                 )
             if options.voxel_m is not None:
                 xyz, intensity = voxel_downsample(xyz, options.voxel_m, intensity)
@@ -349,33 +350,18 @@ def _write_session(
 def _accumulated(
     world: World,
     sensor: LidarSensor,
-    source: Trajectory,
-    T_world_base: NDArray[np.float64],
-    stamp_ns: int,
-    T_base_sensor: NDArray[np.float64],
-    options: SimulateOptions,
-    key: tuple[int, int],
+    T_sweeps: NDArray[np.float64],
     first: tuple[NDArray[np.float32], NDArray[np.float32]],
+    seed: list[int],
 ) -> tuple[NDArray[np.float32], NDArray[np.float32]]:
-    """The keyframe's sweep (``first``) and the ``options.sweeps - 1`` before it, in its frame."""
+    """The keyframe's sweep ``first`` (cast from ``T_sweeps[0]``) and the others of
+    ``T_sweeps``, cast now (random streams ``seed + [j]``), all in the keyframe's sensor frame."""
     from gmld_logs.sim.lidar import scan
 
-    index, k = key
-    T_sweeps = sweep_poses(
-        world,
-        source,
-        T_world_base,
-        stamp_ns,
-        T_base_sensor,
-        options,
-        np.random.default_rng([options.seed, index, 4, k]),
-    )
     T_key_world = np.linalg.inv(T_sweeps[0])
     xyz, intensity = [first[0]], [first[1]]
     for j in range(1, len(T_sweeps)):
-        earlier = scan(
-            world, T_sweeps[j], sensor, np.random.default_rng([options.seed, index, 5, k, j])
-        )
+        earlier = scan(world, T_sweeps[j], sensor, np.random.default_rng([*seed, j]))
         T = (T_key_world @ T_sweeps[j]).astype(np.float32)
         moved = np.empty_like(earlier.xyz)
         for a in range(3):  # element-wise, as in lidar._rays: a BLAS matmul stalls behind open3d
