@@ -235,7 +235,7 @@ def test_accumulated_sweeps_land_on_the_world_and_fill_in_the_rings(tmp_path: Pa
         assert np.quantile(d4, 0.99) < 0.12  # registered by their true poses: on the surfaces
     # one sweep's far points lie on the beams' elevations; the shaken earlier sweeps fill between
     beams = np.sort(np.asarray(SENSORS["os0_64"].elevations_deg))
-    for name, share_max, share_min in (("one", 1.01, 0.95), ("many", 0.6, 0.0)):
+    for name, share_min, share_max in (("one", 0.95, 1.0), ("many", 0.0, 0.6)):
         kf = pl.read_parquet(tmp_path / name / "work" / "keyframes" / "session_0.parquet")
         for pts in kf["points"].to_list():
             p = np.asarray(pts)
