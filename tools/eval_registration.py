@@ -2,6 +2,7 @@
 
 Usage: .venv/bin/python tools/eval_registration.py [--model PATH] [--sim data/val] [--balm DIR]
        [--max-pairs 200] [--methods gmld,fpfh] [--crop-radius 40] [--noise SIGMA]
+       [--pairs-out PAIRS.parquet]
 Pairs: all keyframe pairs within 5 m in the ground truth (inter-session, plus intra-session
 revisits at least 30 keyframes apart). Prints recall (RE < 5 deg and TE < 2 m), mean TE and RE
 of the recalled pairs, per data set and method, as a Markdown table. Two estimators per method:
@@ -10,6 +11,8 @@ clique of length-consistent correspondences (the verify stage's coarse pose, sti
 inlier ratio is the share of the s best correspondences within 0.6 m under the true pose.
 `--sim` takes data roots: simulated ones (tools/make_training_data.py) or roots of your own logs
 (tools/make_log_training_data.py); `--balm none` leaves out the real BALM pairs.
+`--pairs-out` also writes each pair's errors, so that two files' runs on the same pairs can be
+compared pair by pair (tools/compare_registrations.py).
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from gmld_logs.model.train import registration_errors
 from gmld_logs.stages.describe import Describer
 from gmld_logs.stages.fpfh import FpfhDescriber
 from gmld_logs.stages.verify import VerifyConfig, best_correspondences, coarse_pose
+from gmld_logs.tables import atomic_path
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -125,7 +129,9 @@ def evaluate(
     s: int,
     seed: int = 0,
     noise: float = 0.0,
-) -> dict[str, dict[str, float]]:
+) -> tuple[dict[str, dict[str, float]], pl.DataFrame]:
+    """Per estimator its summary, and one row per pair and estimator (``i``, ``j``,
+    ``estimator``, ``re_deg``, ``te_m``, ``registered``, ``inlier_ratio``)."""
     pairs = sample_pairs(benchmark_pairs(keyframes), max_pairs, seed)
     clouds = clouds_of(keyframes["points"])
     if noise > 0:
@@ -162,10 +168,29 @@ def evaluate(
         re_c.append(r)
         te_c.append(t)
     seconds = time.perf_counter() - t0
-    return {
+    summaries = {
         "svd": _summary(re, te, seconds, inliers),
         "svd+clique": _summary(re_c, te_c, seconds, []),
     }
+    n = pairs.height
+    rows = pl.DataFrame(
+        {
+            "i": np.tile(pairs["i"].to_numpy(), 2),
+            "j": np.tile(pairs["j"].to_numpy(), 2),
+            "estimator": ["svd"] * n + ["svd+clique"] * n,
+            "re_deg": np.asarray(re + re_c, dtype=np.float64),
+            "te_m": np.asarray(te + te_c, dtype=np.float64),
+            "inlier_ratio": inliers + [None] * n,
+        },
+        schema_overrides={"i": pl.Int64, "j": pl.Int64, "inlier_ratio": pl.Float64},
+    ).with_columns(registered=(pl.col("re_deg") < 5.0) & (pl.col("te_m") < 2.0))
+    return summaries, rows
+
+
+def write_pair_rows(rows: pl.DataFrame, path: Path) -> None:
+    """The per-pair table as Parquet, written atomically."""
+    with atomic_path(path) as tmp:
+        rows.write_parquet(tmp)
 
 
 def main() -> None:
@@ -186,6 +211,13 @@ def main() -> None:
         default=0.0,
         help="Add Gaussian noise of this sigma (m, per axis) to every cloud before describing.",
     )
+    parser.add_argument(
+        "--pairs-out",
+        type=Path,
+        default=None,
+        help="Also write every pair's errors to this Parquet file (for "
+        "tools/compare_registrations.py).",
+    )
     args = parser.parse_args()
     gmld = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
     methods: dict[str, Describer] = {"gmld": gmld, "fpfh": FpfhDescriber(gmld)}
@@ -195,17 +227,25 @@ def main() -> None:
         "| inlier ratio of the s best (0.6 m) | time (s) |"
     )
     print("|---|---|---|---|---|---|---|---|---|")
+    tables = []
     for name, keyframes in data_sets(args.sim, balm):
         for method in args.methods.split(","):
-            for estimator, r in evaluate(
+            summaries, rows = evaluate(
                 keyframes, methods[method], args.max_pairs, args.s, noise=args.noise
-            ).items():
+            )
+            tables.append(rows.with_columns(data=pl.lit(name), method=pl.lit(method)))
+            for estimator, r in summaries.items():
                 print(
                     f"| {name} | {method} | {estimator} | {r['pairs']} | "
                     f"{r['recall'] * 100:.1f} % | {_number(r['te'])} | {_number(r['re'])} | "
                     f"{_percent(r['inlier_ratio'])} | {r['seconds']:.0f} |",
                     flush=True,
                 )
+    if args.pairs_out is not None and tables:
+        table = pl.concat(tables)
+        first = ["data", "method", "estimator", "i", "j"]
+        rest = [c for c in table.columns if c not in first]
+        write_pair_rows(table.select(*first, *rest), args.pairs_out)
 
 
 if __name__ == "__main__":

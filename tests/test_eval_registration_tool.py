@@ -1,0 +1,88 @@
+"""tools/eval_registration.py: per-pair rows agree with the summaries and are written whole."""
+
+from __future__ import annotations
+
+import importlib
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+import polars as pl
+import pyarrow as pa
+import pytest
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from gmld_logs.tables import points_column, transforms_column
+
+TOOLS = Path(__file__).resolve().parents[1] / "tools"
+
+
+@pytest.fixture
+def tool(monkeypatch: pytest.MonkeyPatch) -> ModuleType:
+    monkeypatch.syspath_prepend(str(TOOLS))
+    return importlib.import_module("eval_registration")
+
+
+@dataclass
+class _Description:
+    keypoints: NDArray[np.float32]
+    descriptors: NDArray[np.float32]
+
+
+class _ByIndex:
+    """Every cloud sees the same world points in the same order: descriptor = the point's index
+    (one-hot), so the s = n best correspondences are all right."""
+
+    def __init__(self, scramble: bool = False) -> None:
+        self.scramble = scramble
+        self.calls = 0
+
+    def describe(self, cloud: NDArray[np.float32]) -> _Description:
+        eye = np.eye(len(cloud), dtype=np.float32)
+        if self.scramble:  # each cloud's own random labels: the matches are wrong
+            self.calls += 1
+            eye = eye[np.random.default_rng(self.calls).permutation(len(cloud))]
+        return _Description(cloud.copy(), eye)
+
+
+def _keyframes() -> pl.DataFrame:
+    rng = np.random.default_rng(3)
+    world = rng.uniform(-15.0, 15.0, (40, 3))
+    poses, clouds = [], []
+    for k, (x, yaw) in enumerate([(0.0, 0.0), (1.0, 20.0), (0.5, -30.0), (2.0, 45.0)]):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_euler("z", yaw, degrees=True).as_matrix()
+        T[:3, 3] = [x, 0.2 * k, 0.0]
+        poses.append(T)
+        clouds.append(((world - T[:3, 3]) @ T[:3, :3]).astype(np.float32))
+    table = pa.table(
+        {
+            "session": ["a", "a", "b", "b"],
+            "points": points_column(clouds),
+            "T_world_sensor": transforms_column(np.stack(poses)),
+        }
+    )
+    frame = pl.from_arrow(table)
+    assert isinstance(frame, pl.DataFrame)
+    return frame
+
+
+def test_rows_match_the_summary_and_round_trip(tool: ModuleType, tmp_path: Path) -> None:
+    summaries, rows = tool.evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40)
+    assert rows.height == 2 * 4  # 4 inter-session pairs (a-a is under 30 apart), 2 estimators
+    assert summaries["svd"]["pairs"] == 4
+    svd = rows.filter(pl.col("estimator") == "svd")
+    assert svd["registered"].all() and svd["te_m"].max() < 1e-3
+    assert svd["inlier_ratio"].to_list() == pytest.approx([1.0] * 4)
+    assert rows.filter(pl.col("estimator") == "svd+clique")["inlier_ratio"].is_null().all()
+    tool.write_pair_rows(rows, tmp_path / "pairs.parquet")
+    assert pl.read_parquet(tmp_path / "pairs.parquet").equals(rows)
+
+
+def test_wrong_matches_are_rows_that_did_not_register(tool: ModuleType) -> None:
+    summaries, rows = tool.evaluate(_keyframes(), _ByIndex(scramble=True), max_pairs=10, s=40)
+    svd = rows.filter(pl.col("estimator") == "svd")
+    assert svd["registered"].mean() == pytest.approx(summaries["svd"]["recall"])
+    assert not svd["registered"].all()
