@@ -78,7 +78,7 @@ def test_cli_prints_a_table_and_names_a_missing_file(
     monkeypatch.setattr(sys, "argv", ["x", a, b])
     tool.main()
     out = capsys.readouterr().out
-    assert "| BALM (real) | gmld | svd | 2 | 50.0 % | 100.0 % | 0 | 1 | 1.000 |" in out
+    assert "| BALM (real) | gmld | svd | 2 | 50.0 % | 100.0 % | 0 | 1 | 1 |" in out
     monkeypatch.setattr(sys, "argv", ["x", a, missing])
     with pytest.raises(SystemExit, match=r"no\.parquet"):
         tool.main()

@@ -5,7 +5,8 @@ A and B are `tools/eval_registration.py --pairs-out` tables of the same pairs (t
 `--max-pairs` and seed). Prints per data set, method and estimator the pairs, each file's recall,
 the pairs only A registers and those only B registers, and the exact two-sided McNemar p-value
 (a binomial test on those discordant pairs): how likely a split at least that uneven would be if
-the two files registered equally well. A pair registers when RE < 5 deg and TE < 2 m.
+the two files registered equally well. A pair registers when RE < 5 deg and TE < 2 m. Pairs that
+share a keyframe are not independent, so the p-value is optimistic: read small ones only.
 """
 
 from __future__ import annotations
@@ -70,7 +71,7 @@ def main() -> None:
         print(
             f"| {row['data']} | {row['method']} | {row['estimator']} | {row['pairs']} | "
             f"{row['recall_a'] * 100:.1f} % | {row['recall_b'] * 100:.1f} % | "
-            f"{row['only_a']} | {row['only_b']} | {row['p_value']:.3f} |"
+            f"{row['only_a']} | {row['only_b']} | {row['p_value']:.2g} |"
         )
 
 
