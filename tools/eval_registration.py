@@ -46,6 +46,7 @@ from gmld_logs.stages.verify import VerifyConfig, best_correspondences, coarse_p
 from gmld_logs.tables import atomic_path
 
 ROOT = Path(__file__).resolve().parents[1]
+RECALL_RE_DEG, RECALL_TE_M = 5.0, 2.0  # a pair registers below both
 
 
 def data_sets(sim: list[Path], balm: Path | None) -> list[tuple[str, pl.DataFrame]]:
@@ -95,7 +96,7 @@ def _summary(
     re: list[float], te: list[float], seconds: float, inliers: list[float]
 ) -> dict[str, float]:
     re_a, te_a = np.asarray(re), np.asarray(te)
-    ok = (re_a < 5.0) & (te_a < 2.0)
+    ok = (re_a < RECALL_RE_DEG) & (te_a < RECALL_TE_M)
     return {
         "pairs": len(re),
         "inlier_ratio": float(np.nanmean(inliers)) if inliers else float("nan"),
@@ -183,7 +184,7 @@ def evaluate(
             "inlier_ratio": inliers + [None] * n,
         },
         schema_overrides={"i": pl.Int64, "j": pl.Int64, "inlier_ratio": pl.Float64},
-    ).with_columns(registered=(pl.col("re_deg") < 5.0) & (pl.col("te_m") < 2.0))
+    ).with_columns(registered=(pl.col("re_deg") < RECALL_RE_DEG) & (pl.col("te_m") < RECALL_TE_M))
     return summaries, rows
 
 
