@@ -75,6 +75,13 @@ def test_rows_match_the_summary_and_round_trip(tool: ModuleType, tmp_path: Path)
     assert summaries["svd"]["pairs"] == 4
     svd = rows.filter(pl.col("estimator") == "svd")
     assert svd["registered"].all() and svd["te_m"].max() < 1e-3
+    assert set(zip(svd["session_i"], svd["session_j"], strict=True)) == {("a", "b")}
+    turns = [30.0, 45.0, 50.0, 25.0]  # the yaws' differences, pairs 0-2, 0-3, 1-2, 1-3
+    assert svd.sort("i", "j")["turn_deg"].to_list() == pytest.approx(turns)
+    gaps = [(0.5, 0.4), (2.0, 0.6), (0.5, 0.2), (1.0, 0.4)]  # pairs 0-2, 0-3, 1-2, 1-3
+    assert svd.sort("i", "j")["distance_m"].to_list() == pytest.approx(
+        [float(np.hypot(*g)) for g in gaps]
+    )
     assert svd["inlier_ratio"].to_list() == pytest.approx([1.0] * 4)
     assert rows.filter(pl.col("estimator") == "svd+clique")["inlier_ratio"].is_null().all()
     tool.write_pair_rows(rows, tmp_path / "pairs.parquet")

@@ -26,6 +26,7 @@ import numpy as np
 import polars as pl
 import torch
 
+from gmld_logs.geometry.se3 import rotation_angle
 from gmld_logs.ingest.session import ingest_log
 from gmld_logs.model.data_roots import TRUTH_FILES, find_roots, root_keyframes, truth_file
 from gmld_logs.model.describer import GmldDescriber
@@ -131,8 +132,9 @@ def evaluate(
     seed: int = 0,
     noise: float = 0.0,
 ) -> tuple[dict[str, dict[str, float]], pl.DataFrame]:
-    """Per estimator its summary, and one row per pair and estimator (``i``, ``j``,
-    ``estimator``, ``re_deg``, ``te_m``, ``registered``, ``inlier_ratio``)."""
+    """Per estimator its summary, and one row per pair and estimator (``i``, ``j``, their
+    sessions, ``distance_m`` between the sensors, ``turn_deg``: the true rotation between
+    them, ``estimator``, ``re_deg``, ``te_m``, ``registered``, ``inlier_ratio``)."""
     pairs = sample_pairs(benchmark_pairs(keyframes), max_pairs, seed)
     clouds = clouds_of(keyframes["points"])
     if noise > 0:
@@ -174,10 +176,16 @@ def evaluate(
         "svd+clique": _summary(re_c, te_c, seconds, []),
     }
     n = pairs.height
+    truths = transforms_of(pairs["T_j_i"]) if n else np.zeros((0, 4, 4))
+    turns = np.degrees(rotation_angle(truths))
     rows = pl.DataFrame(
         {
             "i": np.tile(pairs["i"].to_numpy(), 2),
             "j": np.tile(pairs["j"].to_numpy(), 2),
+            "session_i": pairs["session_i"].to_list() * 2,
+            "session_j": pairs["session_j"].to_list() * 2,
+            "distance_m": np.tile(pairs["distance"].to_numpy(), 2),
+            "turn_deg": np.tile(turns, 2),
             "estimator": ["svd"] * n + ["svd+clique"] * n,
             "re_deg": np.asarray(re + re_c, dtype=np.float64),
             "te_m": np.asarray(te + te_c, dtype=np.float64),
