@@ -93,14 +93,14 @@ def sample_pairs(pairs: pl.DataFrame, max_pairs: int, seed: int = 0) -> pl.DataF
     return pairs.sample(max_pairs, seed=seed) if pairs.height > max_pairs else pairs
 
 
-def _summary(
-    re: list[float], te: list[float], seconds: float, inliers: list[float]
-) -> dict[str, float]:
-    re_a, te_a = np.asarray(re), np.asarray(te)
-    ok = (re_a < RECALL_RE_DEG) & (te_a < RECALL_TE_M)
+def _summary(rows: pl.DataFrame, seconds: float) -> dict[str, float]:
+    """Recall, mean TE / RE of the registered pairs, mean inlier ratio: one estimator's rows."""
+    ok = rows["registered"].to_numpy()
+    re_a, te_a = rows["re_deg"].to_numpy(), rows["te_m"].to_numpy()
+    inliers = rows["inlier_ratio"].drop_nulls().to_numpy()
     return {
-        "pairs": len(re),
-        "inlier_ratio": float(np.nanmean(inliers)) if inliers else float("nan"),
+        "pairs": rows.height,
+        "inlier_ratio": float(np.nanmean(inliers)) if len(inliers) else float("nan"),
         "recall": float(ok.mean()) if len(ok) else float("nan"),
         "te": float(te_a[ok].mean()) if ok.any() else float("nan"),
         "re": float(re_a[ok].mean()) if ok.any() else float("nan"),
@@ -171,10 +171,6 @@ def evaluate(
         re_c.append(r)
         te_c.append(t)
     seconds = time.perf_counter() - t0
-    summaries = {
-        "svd": _summary(re, te, seconds, inliers),
-        "svd+clique": _summary(re_c, te_c, seconds, []),
-    }
     n = pairs.height
     truths = transforms_of(pairs["T_j_i"]) if n else np.zeros((0, 4, 4))
     turns = np.degrees(rotation_angle(truths))
@@ -193,6 +189,10 @@ def evaluate(
         },
         schema_overrides={"i": pl.Int64, "j": pl.Int64, "inlier_ratio": pl.Float64},
     ).with_columns(registered=(pl.col("re_deg") < RECALL_RE_DEG) & (pl.col("te_m") < RECALL_TE_M))
+    summaries = {
+        estimator: _summary(rows.filter(pl.col("estimator") == estimator), seconds)
+        for estimator in ("svd", "svd+clique")
+    }
     return summaries, rows
 
 
