@@ -56,6 +56,14 @@ class TrainConfig(BaseModel):
     lr_decay_every: int = Field(1000, ge=1, description="... applied every this many steps.")
     pair_max_distance: float = Field(10.0, gt=0, description="Training pairs: sensors this close.")
     pair_min_overlap: float = Field(0.3, ge=0, le=1)
+    pair_min_turn_deg: float = Field(
+        0.0,
+        ge=0,
+        le=180,
+        description="Training pairs: keep only those whose true rotation is at least this "
+        "(deg); 0 keeps all. Walked revisits turn between the scans where driven ones mostly "
+        "do not.",
+    )
     crop_radius: float | None = Field(40.0, description="Train on points within this radius.")
     max_points: int | None = Field(12000, description="... and at most this many (random).")
     crop_radius_min: float | None = Field(

@@ -86,13 +86,15 @@ def load_pairs(
     min_overlap: float,
     announce: Callable[[str], None] | None = None,
     repeats: Sequence[int] | None = None,
+    min_turn_deg: float = 0.0,
 ) -> PairSet:
     """Pairs of every data root: training pairs (by overlap) or evaluation pairs (within 5 m).
 
     ``announce`` is told before a root's pairs are mined (slow the first time: minutes per
     thousand keyframes); later loads read them from the root's cache. ``repeats`` (one per
     path, default 1) lists each path's pairs that many times, so they are drawn that many
-    times as often."""
+    times as often; ``min_turn_deg`` keeps only the pairs whose true rotation is at least
+    that many degrees."""
     if repeats is None:
         repeats = [1] * len(paths)
     if len(repeats) != len(paths) or min(repeats, default=1) < 1:
@@ -111,11 +113,20 @@ def load_pairs(
                 min_overlap=min_overlap,
                 announce=announce,
             )
+            if min_turn_deg > 0:
+                turns = np.rad2deg(rotation_angle(transforms_of(pairs["T_j_i"])))
+                pairs = pairs.filter(pl.Series(turns >= min_turn_deg))
             offset = len(clouds)
             clouds += found
             shifted = pairs.with_columns(pl.col("i") + offset, pl.col("j") + offset)
             tables += [shifted] * times
-    return PairSet(clouds, pl.concat(tables))
+    pairs = pl.concat(tables)
+    if min_turn_deg > 0 and pairs.height == 0:
+        raise StageError(
+            f"no training pairs in {', '.join(map(str, paths))} turn by at least "
+            f"{min_turn_deg:g} deg: lower pair_min_turn_deg or add data with revisits"
+        )
+    return PairSet(clouds, pairs)
 
 
 def registration_errors(T_est: np.ndarray, T_gt: np.ndarray) -> tuple[float, float]:
@@ -311,6 +322,7 @@ class Trainer:
             min_overlap=cfg.pair_min_overlap,
             announce=announce,
             repeats=cfg.train_data_repeats,
+            min_turn_deg=cfg.pair_min_turn_deg,
         )
         val = (
             load_pairs(

@@ -6,6 +6,7 @@ import shutil
 from pathlib import Path
 
 import numpy as np
+import polars as pl
 import pytest
 import torch
 
@@ -223,3 +224,20 @@ def test_train_data_repeats_draw_a_path_more_often(data_root: Path, tmp_path: Pa
         load_pairs([data_root, other], repeats=[1], **kw)  # type: ignore[arg-type]
     with pytest.raises(StageError, match="train_data_repeats"):
         load_pairs([data_root, other], repeats=[1, 0], **kw)  # type: ignore[arg-type]
+
+
+def test_min_turn_keeps_only_the_turned_pairs(data_root: Path) -> None:
+    from gmld_logs.errors import StageError
+    from gmld_logs.geometry.se3 import rotation_angle
+    from gmld_logs.model.pairs import transforms_of
+    from gmld_logs.model.train import load_pairs
+
+    kw = {"evaluation": False, "max_distance": 4.0, "min_overlap": 0.3}
+    every = load_pairs([data_root], **kw).pairs  # type: ignore[arg-type]
+    turns = np.rad2deg(rotation_angle(transforms_of(every["T_j_i"])))
+    threshold = float(np.median(turns))
+    kept = load_pairs([data_root], min_turn_deg=threshold, **kw).pairs  # type: ignore[arg-type]
+    assert 0 < kept.height < every.height
+    assert kept.equals(every.filter(pl.Series(turns >= threshold)))
+    with pytest.raises(StageError, match="turn by at least 180 deg"):
+        load_pairs([data_root], min_turn_deg=180.0, **kw)  # type: ignore[arg-type]

@@ -1,0 +1,46 @@
+# `gmld train --config pipelines/train-turned.yaml`: run y (session 21). BALM's pairs fail with
+# the turn between the scans (session 20: SVD recall 61 / 45 / 12 / 11 % for 0-30 / 30-90 /
+# 90-150 / 150-180 deg), while three quarters of the training pairs turn less than 30 deg. This
+# run keeps only the training pairs turned by 30 deg or more (about 10,800 of 42,000) and draws
+# the street worlds twice, so the hand-held pairs keep about the share they had in runs t, u
+# and x (26 %). Otherwise run x: from the shipped (session-18) file, 1,500 steps, a fresh Adam
+# at 3e-4, seed 21. The starting file: git show 20636cc:gmld_logs/weights/gmld-cpu.pt >
+# runs/s21/s18.pt. Its rule (written before its first step): docs/model.md, "Session 21".
+train:
+  model:
+    voxel: 0.3
+    num_stages: 4
+    init_dim: 16
+    dense_dim: 64
+    neighbor_limits: [32, 32, 32, 32]
+    keypoint_k: 64
+    keypoint_dilation: 2
+    descriptor_dim: 256
+    heads: 4
+    layers: 3
+    use_keypoints: true
+    use_plane: true
+  train_data: [data/train, data/train-handheld]
+  train_data_repeats: [2, 1]
+  val_data: [data/val]
+  out: runs/cpu-y21
+  init_from: runs/s21/s18.pt
+  seed: 21
+  steps: 1500
+  threads: 2
+  lr: 0.0003
+  lr_decay: 0.95
+  lr_decay_every: 1000
+  pair_max_distance: 10.0
+  pair_min_overlap: 0.3
+  pair_min_turn_deg: 30.0
+  crop_radius: 40.0
+  max_points: 12000
+  augment_roll_pitch_deg: 10.0
+  positive_radius: 0.6
+  overlap_threshold: 0.3
+  num_correspondences: 256
+  checkpoint_every: 50
+  transform_warmup_steps: 20000
+  val_every: 250
+  val_pairs: 30
