@@ -93,3 +93,41 @@ def test_wrong_matches_are_rows_that_did_not_register(tool: ModuleType) -> None:
     svd = rows.filter(pl.col("estimator") == "svd")
     assert svd["registered"].mean() == pytest.approx(summaries["svd"]["recall"])
     assert not svd["registered"].all()
+
+
+@pytest.mark.parametrize("orientation", ["random-yaw", "true-yaw", "true-level", "true-world"])
+def test_reorient_turns_the_clouds_but_not_the_world(tool: ModuleType, orientation: str) -> None:
+    from gmld_logs.model.pairs import clouds_of, transforms_of
+
+    keyframes = _keyframes()
+    tilt = np.eye(4)
+    tilt[:3, :3] = Rotation.from_euler("x", 12.0, degrees=True).as_matrix()
+    poses = transforms_of(keyframes["T_world_sensor"]) @ tilt  # tilted sensors
+    clouds = [c @ tilt[:3, :3] for c in clouds_of(keyframes["points"])]
+    keyframes = keyframes.with_columns(
+        points=pl.Series(points_column(clouds)),
+        T_world_sensor=pl.Series(transforms_column(poses)),
+    )
+    turned = tool.reorient(keyframes, orientation, seed=4)
+    new_poses = transforms_of(turned["T_world_sensor"])
+    for T, cloud, T_new, new in zip(
+        poses, clouds, new_poses, clouds_of(turned["points"]), strict=True
+    ):
+        world = cloud @ T[:3, :3].T + T[:3, 3]
+        assert np.allclose(new @ T_new[:3, :3].T + T_new[:3, 3], world, atol=1e-4)
+        assert np.allclose(T_new[:3, 3], T[:3, 3])
+        up = T_new[:3, :3].T @ [0.0, 0.0, 1.0]  # the world's up, seen from the turned sensor
+        heading = np.degrees(np.arctan2(T_new[1, 0], T_new[0, 0]))
+        if orientation in ("true-level", "true-world"):
+            assert np.allclose(up, [0.0, 0.0, 1.0], atol=1e-9)
+        else:  # a turn about the sensor's z keeps its tilt
+            assert np.degrees(np.arccos(up[2])) == pytest.approx(12.0)
+        if orientation in ("true-yaw", "true-world"):
+            assert heading == pytest.approx(0.0, abs=1e-6)
+    summaries, rows = tool.evaluate(turned, _ByIndex(), max_pairs=10, s=40)
+    assert summaries["svd"]["recall"] == 1.0
+    turns = rows.filter(pl.col("estimator") == "svd")["turn_deg"].to_numpy()
+    if orientation == "true-world":
+        assert np.allclose(turns, 0.0, atol=1e-4)
+    with pytest.raises(ValueError, match="use one of sensor"):
+        tool.reorient(keyframes, "upside-down")

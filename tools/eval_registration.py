@@ -2,7 +2,7 @@
 
 Usage: .venv/bin/python tools/eval_registration.py [--model PATH] [--sim data/val] [--balm DIR]
        [--max-pairs 200] [--methods gmld,fpfh] [--crop-radius 40] [--noise SIGMA]
-       [--pairs-out PAIRS.parquet]
+       [--pairs-out PAIRS.parquet] [--orient sensor|random-yaw|true-yaw|true-level|true-world]
 Pairs: all keyframe pairs within 5 m in the ground truth (inter-session, plus intra-session
 revisits at least 30 keyframes apart). Prints recall (RE < 5 deg and TE < 2 m), mean TE and RE
 of the recalled pairs, per data set and method, as a Markdown table. Two estimators per method:
@@ -12,7 +12,10 @@ inlier ratio is the share of the s best correspondences within 0.6 m under the t
 `--sim` takes data roots: simulated ones (tools/make_training_data.py) or roots of your own logs
 (tools/make_log_training_data.py); `--balm none` leaves out the real BALM pairs.
 `--pairs-out` also writes each pair's errors, so that two files' runs on the same pairs can be
-compared pair by pair (tools/compare_registrations.py).
+compared pair by pair (tools/compare_registrations.py). `--orient` turns every cloud about its
+sensor before describing it, a diagnostic of how far the descriptors depend on the clouds'
+orientation: by a random yaw, or (reading the ground truth, so never a method) to the world's
+heading, level, or both (`true-world`: every cloud in the world's axes).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import torch
+from scipy.spatial.transform import Rotation
 
 from gmld_logs.geometry.se3 import rotation_angle
 from gmld_logs.ingest.session import ingest_log
@@ -44,10 +48,11 @@ from gmld_logs.model.train import registration_errors
 from gmld_logs.stages.describe import Describer
 from gmld_logs.stages.fpfh import FpfhDescriber
 from gmld_logs.stages.verify import VerifyConfig, best_correspondences, coarse_pose
-from gmld_logs.tables import atomic_path
+from gmld_logs.tables import atomic_path, points_column, transforms_column
 
 ROOT = Path(__file__).resolve().parents[1]
 RECALL_RE_DEG, RECALL_TE_M = 5.0, 2.0  # a pair registers below both
+ORIENTATIONS = ("sensor", "random-yaw", "true-yaw", "true-level", "true-world")
 
 
 def data_sets(sim: list[Path], balm: Path | None) -> list[tuple[str, pl.DataFrame]]:
@@ -122,6 +127,51 @@ def add_noise(clouds: list[np.ndarray], sigma: float, seed: int = 0) -> list[np.
         (c + np.random.default_rng([seed, k]).normal(0.0, sigma, c.shape)).astype(np.float32)
         for k, c in enumerate(clouds)
     ]
+
+
+def _yaw(angle: float) -> np.ndarray:
+    c, s = np.cos(angle), np.sin(angle)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def _level(R_world_sensor: np.ndarray) -> np.ndarray:
+    """The smallest rotation that turns the world's up, seen from the sensor, into z."""
+    up = R_world_sensor.T @ np.array([0.0, 0.0, 1.0])
+    turn, _ = Rotation.align_vectors([[0.0, 0.0, 1.0]], [up])
+    return np.asarray(turn.as_matrix())
+
+
+def reorient(keyframes: pl.DataFrame, orientation: str, seed: int = 0) -> pl.DataFrame:
+    """Every cloud turned about its sensor by ``R`` (``ORIENTATIONS``), its pose by ``R^-1``, so
+    the world points and the pairs stay the same and only the clouds' orientation changes."""
+    if orientation not in ORIENTATIONS:
+        raise ValueError(f"orientation {orientation!r}: use one of {', '.join(ORIENTATIONS)}")
+    if orientation == "sensor":
+        return keyframes
+    rng = np.random.default_rng(seed)
+    poses = transforms_of(keyframes["T_world_sensor"])
+    clouds, moved = [], []
+    for cloud, T in zip(clouds_of(keyframes["points"]), poses, strict=True):
+        R_ws = T[:3, :3]
+        if orientation == "random-yaw":
+            R = _yaw(rng.uniform(-np.pi, np.pi))
+        elif orientation == "true-yaw":  # about the sensor's z, until its x heads along the world's
+            phi = float(np.arctan2(-R_ws[1, 0], R_ws[1, 1]))
+            if R_ws[0, 0] * np.cos(phi) + R_ws[0, 1] * np.sin(phi) < 0:
+                phi += np.pi
+            R = _yaw(-phi)
+        elif orientation == "true-level":
+            R = _level(R_ws)
+        else:  # true-world
+            R = R_ws
+        clouds.append((cloud @ R.T).astype(np.float32))
+        turned = T.copy()
+        turned[:3, :3] = R_ws @ R.T
+        moved.append(turned)
+    return keyframes.with_columns(
+        points=pl.Series(points_column(clouds)),
+        T_world_sensor=pl.Series(transforms_column(np.stack(moved))),
+    )
 
 
 def evaluate(
@@ -227,6 +277,13 @@ def main() -> None:
         help="Also write every pair's errors to this Parquet file (for "
         "tools/compare_registrations.py).",
     )
+    parser.add_argument(
+        "--orient",
+        choices=ORIENTATIONS,
+        default="sensor",
+        help="Turn every cloud before describing it (a diagnostic; the true-* choices read the "
+        "ground truth).",
+    )
     args = parser.parse_args()
     gmld = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
     methods: dict[str, Describer] = {"gmld": gmld, "fpfh": FpfhDescriber(gmld)}
@@ -237,7 +294,8 @@ def main() -> None:
     )
     print("|---|---|---|---|---|---|---|---|---|")
     tables = []
-    for name, keyframes in data_sets(args.sim, balm):
+    for name, as_logged in data_sets(args.sim, balm):
+        keyframes = reorient(as_logged, args.orient)
         for method in args.methods.split(","):
             summaries, rows = evaluate(
                 keyframes, methods[method], args.max_pairs, args.s, noise=args.noise
