@@ -1,7 +1,7 @@
 # `gmld train --config pipelines/train-turned.yaml`: run y (session 21). BALM's pairs fail with
 # the turn between the scans (session 20: SVD recall 61 / 45 / 12 / 11 % for 0-30 / 30-90 /
 # 90-150 / 150-180 deg), while three quarters of the training pairs turn less than 30 deg. This
-# run keeps only the training pairs turned by 30 deg or more (about 10,800 of 42,000) and draws
+# run keeps only the training pairs turned by 30 deg or more (10,786 of 41,801) and draws
 # the street worlds twice, so the hand-held pairs keep about the share they had in runs t, u
 # and x (26 %). Otherwise run x: from the shipped (session-18) file, 1,500 steps, a fresh Adam
 # at 3e-4, seed 21. The starting file: git show 20636cc:gmld_logs/weights/gmld-cpu.pt >
