@@ -129,11 +129,6 @@ def add_noise(clouds: list[np.ndarray], sigma: float, seed: int = 0) -> list[np.
     ]
 
 
-def _yaw(angle: float) -> np.ndarray:
-    c, s = np.cos(angle), np.sin(angle)
-    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
 def _level(R_world_sensor: np.ndarray) -> np.ndarray:
     """The smallest rotation that turns the world's up, seen from the sensor, into z."""
     up = R_world_sensor.T @ np.array([0.0, 0.0, 1.0])
@@ -154,12 +149,12 @@ def reorient(keyframes: pl.DataFrame, orientation: str, seed: int = 0) -> pl.Dat
     for cloud, T in zip(clouds_of(keyframes["points"]), poses, strict=True):
         R_ws = T[:3, :3]
         if orientation == "random-yaw":
-            R = _yaw(rng.uniform(-np.pi, np.pi))
+            R = Rotation.from_euler("z", rng.uniform(-np.pi, np.pi)).as_matrix()
         elif orientation == "true-yaw":  # about the sensor's z, until its x heads along the world's
             phi = float(np.arctan2(-R_ws[1, 0], R_ws[1, 1]))
             if R_ws[0, 0] * np.cos(phi) + R_ws[0, 1] * np.sin(phi) < 0:
                 phi += np.pi
-            R = _yaw(-phi)
+            R = Rotation.from_euler("z", -phi).as_matrix()
         elif orientation == "true-level":
             R = _level(R_ws)
         else:  # true-world
