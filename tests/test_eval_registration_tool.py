@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
 
@@ -14,6 +13,7 @@ import pytest
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from gmld_logs.stages.describe import KeyframeDescription
 from gmld_logs.tables import points_column, transforms_column
 
 TOOLS = Path(__file__).resolve().parents[1] / "tools"
@@ -25,12 +25,6 @@ def tool(monkeypatch: pytest.MonkeyPatch) -> ModuleType:
     return importlib.import_module("eval_registration")
 
 
-@dataclass
-class _Description:
-    keypoints: NDArray[np.float32]
-    descriptors: NDArray[np.float32]
-
-
 class _ByIndex:
     """Every cloud sees the same world points in the same order: descriptor = the point's index
     (one-hot), so the s = n best correspondences are all right."""
@@ -39,12 +33,15 @@ class _ByIndex:
         self.scramble = scramble
         self.calls = 0
 
-    def describe(self, cloud: NDArray[np.float32]) -> _Description:
+    def describe(self, cloud: NDArray[np.float32]) -> KeyframeDescription:
         eye = np.eye(len(cloud), dtype=np.float32)
         if self.scramble:  # each cloud's own random labels: the matches are wrong
             self.calls += 1
             eye = eye[np.random.default_rng(self.calls).permutation(len(cloud))]
-        return _Description(cloud.copy(), eye)
+        n = len(cloud)
+        return KeyframeDescription(
+            cloud.copy(), eye, np.zeros((n, 3, 3), np.float32), np.zeros((n, 3), np.float32)
+        )
 
 
 def _keyframes() -> pl.DataFrame:
@@ -86,6 +83,15 @@ def test_rows_match_the_summary_and_round_trip(tool: ModuleType, tmp_path: Path)
     assert rows.filter(pl.col("estimator") == "svd+clique")["inlier_ratio"].is_null().all()
     tool.write_pair_rows(rows, tmp_path / "pairs.parquet")
     assert pl.read_parquet(tmp_path / "pairs.parquet").equals(rows)
+
+
+def test_yaw_hypotheses_keep_a_yaw_blind_describer_right(tool: ModuleType) -> None:
+    _, plain = tool.evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40)
+    summaries, rows = tool.evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40, yaws=4)
+    assert summaries["svd"]["recall"] == 1.0 and summaries["svd+clique"]["recall"] == 1.0
+    assert rows["yaw_deg"].to_list() == [0.0] * rows.height  # every hypothesis fits: the first
+    assert plain["yaw_deg"].to_list() == [0.0] * plain.height
+    assert rows["te_m"].to_numpy() == pytest.approx(plain["te_m"].to_numpy(), abs=1e-4)
 
 
 def test_wrong_matches_are_rows_that_did_not_register(tool: ModuleType) -> None:

@@ -3,6 +3,7 @@
 Usage: .venv/bin/python tools/eval_registration.py [--model PATH] [--sim data/val] [--balm DIR]
        [--max-pairs 200] [--methods gmld,fpfh] [--crop-radius 40] [--noise SIGMA]
        [--pairs-out PAIRS.parquet] [--orient sensor|random-yaw|true-yaw|true-level|true-world]
+       [--yaws K]
 Pairs: all keyframe pairs within 5 m in the ground truth (inter-session, plus intra-session
 revisits at least 30 keyframes apart). Prints recall (RE < 5 deg and TE < 2 m), mean TE and RE
 of the recalled pairs, per data set and method, as a Markdown table. Two estimators per method:
@@ -15,7 +16,11 @@ inlier ratio is the share of the s best correspondences within 0.6 m under the t
 compared pair by pair (tools/compare_registrations.py). `--orient` turns every cloud about its
 sensor before describing it, a diagnostic of how far the descriptors depend on the clouds'
 orientation: by a random yaw, or (reading the ground truth, so never a method) to the world's
-heading, level, or both (`true-world`: every cloud in the world's axes).
+heading, level, or both (`true-world`: every cloud in the world's axes). `--yaws K` is a
+method, not a diagnostic: each pair's source cloud is described at K headings about its sensor,
+and each estimator keeps the hypothesis its own consensus prefers (svd: the most of the s
+correspondences within 0.6 m under its pose; svd+clique: the largest clique), never reading the
+ground truth (gmld_logs/stages/yaw_search.py).
 """
 
 from __future__ import annotations
@@ -43,11 +48,12 @@ from gmld_logs.model.pairs import (
     mine_pairs,
     transforms_of,
 )
-from gmld_logs.model.registration import correspondence_inlier_ratio, register_from_descriptors
+from gmld_logs.model.registration import correspondence_inlier_ratio
 from gmld_logs.model.train import registration_errors
-from gmld_logs.stages.describe import Describer
+from gmld_logs.stages.describe import Describer, KeyframeDescription
 from gmld_logs.stages.fpfh import FpfhDescriber
-from gmld_logs.stages.verify import VerifyConfig, best_correspondences, coarse_pose
+from gmld_logs.stages.verify import VerifyConfig, best_correspondences
+from gmld_logs.stages.yaw_search import coarse_over_yaws, describe_at_yaws, svd_over_yaws
 from gmld_logs.tables import atomic_path, points_column, transforms_column
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -176,33 +182,31 @@ def evaluate(
     s: int,
     seed: int = 0,
     noise: float = 0.0,
+    yaws: int = 1,
 ) -> tuple[dict[str, dict[str, float]], pl.DataFrame]:
     """Per estimator its summary, and one row per pair and estimator (``i``, ``j``, their
     sessions, ``distance_m`` between the sensors, ``turn_deg``: the true rotation between
-    them, ``estimator``, ``re_deg``, ``te_m``, ``registered``, ``inlier_ratio``)."""
+    them, ``estimator``, ``re_deg``, ``te_m``, ``registered``, ``inlier_ratio``, ``yaw_deg``:
+    the yaw hypothesis the estimator chose). With ``yaws`` > 1 the source cloud of every pair
+    is described at that many yaws (:mod:`gmld_logs.stages.yaw_search`)."""
     pairs = sample_pairs(benchmark_pairs(keyframes), max_pairs, seed)
     clouds = clouds_of(keyframes["points"])
     if noise > 0:
         clouds = add_noise(clouds, noise, seed)
-    cache: dict[int, object] = {}
-    re, te, re_c, te_c, inliers = [], [], [], [], []
+    cache: dict[int, list[KeyframeDescription]] = {}
+    re, te, re_c, te_c, inliers, chosen, chosen_c = [], [], [], [], [], [], []
     cfg = VerifyConfig(s=s)
     t0 = time.perf_counter()
     for i, j, T_flat in pairs.select("i", "j", "T_j_i").iter_rows():
-        for k in (i, j):
-            if k not in cache:
-                cache[k] = describer.describe(clouds[k])
-        a, b = cache[i], cache[j]
-        T_est, _ = register_from_descriptors(
-            torch.from_numpy(a.keypoints),
-            torch.from_numpy(a.descriptors),  # type: ignore[attr-defined]
-            torch.from_numpy(b.keypoints),
-            torch.from_numpy(b.descriptors),
-            s=s,
-        )  # type: ignore[attr-defined]
+        if i not in cache or len(cache[i]) < yaws:  # the source at every yaw, the target as is
+            cache[i] = describe_at_yaws(describer, clouds[i], yaws)
+        if j not in cache:
+            cache[j] = describe_at_yaws(describer, clouds[j], 1)
+        sources, target = cache[i][:yaws], cache[j][0]
         T_gt = np.asarray(T_flat).reshape(4, 4)
-        r, t = registration_errors(T_est.double().numpy(), T_gt)
-        src, dst = best_correspondences(b, a, s)  # keypoints of a (src) -> b (dst)
+        fit = svd_over_yaws(sources, target, s)
+        r, t = (np.inf, np.inf) if fit.T is None else registration_errors(fit.T, T_gt)
+        src, dst = best_correspondences(target, sources[fit.hypothesis], s)
         inliers.append(
             correspondence_inlier_ratio(
                 torch.from_numpy(src), torch.from_numpy(dst), torch.from_numpy(T_gt)
@@ -210,11 +214,12 @@ def evaluate(
         )
         re.append(r)
         te.append(t)
-        # clique-filtered SVD: verify's coarse pose T_a_b maps b into a, i.e. T_i_j; want T_j_i
-        T_ji, _ = coarse_pose(src, dst, cfg)
-        r, t = (np.inf, np.inf) if T_ji is None else registration_errors(T_ji, T_gt)
+        chosen.append(fit.hypothesis)
+        coarse = coarse_over_yaws(sources, target, cfg)  # clique-filtered SVD, still no GICP
+        r, t = (np.inf, np.inf) if coarse.T is None else registration_errors(coarse.T, T_gt)
         re_c.append(r)
         te_c.append(t)
+        chosen_c.append(coarse.hypothesis)
     seconds = time.perf_counter() - t0
     n = pairs.height
     truths = transforms_of(pairs["T_j_i"]) if n else np.zeros((0, 4, 4))
@@ -231,6 +236,7 @@ def evaluate(
             "re_deg": np.asarray(re + re_c, dtype=np.float64),
             "te_m": np.asarray(te + te_c, dtype=np.float64),
             "inlier_ratio": inliers + [None] * n,
+            "yaw_deg": 360.0 / yaws * np.asarray(chosen + chosen_c, dtype=np.float64),
         },
         schema_overrides={"i": pl.Int64, "j": pl.Int64, "inlier_ratio": pl.Float64},
     ).with_columns(registered=(pl.col("re_deg") < RECALL_RE_DEG) & (pl.col("te_m") < RECALL_TE_M))
@@ -279,7 +285,16 @@ def main() -> None:
         help="Turn every cloud before describing it (a diagnostic; the true-* choices read the "
         "ground truth).",
     )
+    parser.add_argument(
+        "--yaws",
+        type=int,
+        default=1,
+        help="Describe each pair's source cloud at this many yaws about its sensor and keep the "
+        "best-supported pose (gmld_logs/stages/yaw_search.py); 1: as logged only.",
+    )
     args = parser.parse_args()
+    if args.yaws < 1:
+        parser.error(f"--yaws {args.yaws}: need at least 1")
     gmld = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
     methods: dict[str, Describer] = {"gmld": gmld, "fpfh": FpfhDescriber(gmld)}
     balm = args.balm if args.balm.is_dir() else None
@@ -293,7 +308,7 @@ def main() -> None:
         keyframes = reorient(as_logged, args.orient)
         for method in args.methods.split(","):
             summaries, rows = evaluate(
-                keyframes, methods[method], args.max_pairs, args.s, noise=args.noise
+                keyframes, methods[method], args.max_pairs, args.s, noise=args.noise, yaws=args.yaws
             )
             tables.append(rows.with_columns(data=pl.lit(name), method=pl.lit(method)))
             for estimator, r in summaries.items():
