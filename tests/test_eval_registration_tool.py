@@ -29,6 +29,8 @@ class _ByIndex:
     """Every cloud sees the same world points in the same order: descriptor = the point's index
     (one-hot), so the s = n best correspondences are all right."""
 
+    method, model_id = "by-index", "by-index"
+
     def __init__(self, scramble: bool = False) -> None:
         self.scramble = scramble
         self.calls = 0

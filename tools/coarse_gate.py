@@ -19,9 +19,9 @@ import pyarrow.compute as pc
 
 from gmld_logs.geometry.gicp import gicp_align
 from gmld_logs.stages.candidates import candidates_path
+from gmld_logs.stages.correspondences import best_correspondences
 from gmld_logs.stages.verify import (
     VerifyConfig,
-    best_correspondences,
     coarse_pose,
     load_session_inputs,
     register_candidate,

@@ -50,10 +50,11 @@ from gmld_logs.model.pairs import (
 )
 from gmld_logs.model.registration import correspondence_inlier_ratio
 from gmld_logs.model.train import registration_errors
+from gmld_logs.stages.correspondences import best_correspondences
 from gmld_logs.stages.describe import Describer, KeyframeDescription
 from gmld_logs.stages.fpfh import FpfhDescriber
-from gmld_logs.stages.verify import VerifyConfig, best_correspondences
-from gmld_logs.stages.yaw_search import coarse_over_yaws, describe_at_yaws, svd_over_yaws
+from gmld_logs.stages.verify import VerifyConfig, coarse_over_yaws
+from gmld_logs.stages.yaw_search import describe_at_yaws, svd_over_yaws
 from gmld_logs.tables import atomic_path, points_column, transforms_column
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -85,6 +85,16 @@ def describe(
             help="Processes describing keyframes at once (CPU), sharing torch's threads.", min=1
         ),
     ] = 1,
+    yaws: Annotated[
+        int,
+        typer.Option(
+            help="Also describe every keyframe turned to this many headings about its sensor, "
+            "for verify.yaw_hypotheses (each further heading costs a plain pass, in this "
+            "process).",
+            min=1,
+            max=36,
+        ),
+    ] = 1,
 ) -> int:
     """Keypoints and local descriptors for every keyframe -> WORK/descriptors/.
 
@@ -92,8 +102,9 @@ def describe(
     """
     from gmld_logs.errors import ConfigError, StageError
     from gmld_logs.model.describer import GmldDescriber
-    from gmld_logs.stages.describe import Describer, describe_session
+    from gmld_logs.stages.describe import Describer, Progress, describe_session
     from gmld_logs.stages.fpfh import FpfhDescriber
+    from gmld_logs.stages.yaw_search import describe_session_turned
 
     radius = _crop_radius(crop_radius)
     sessions = sorted(p.stem for p in (work / "keyframes").glob("*.parquet"))
@@ -129,6 +140,19 @@ def describe(
                     f"{session}: {new} keyframes described, {kept} kept ({method}, "
                     f"model {describer.model_id})"
                 )
+                if yaws > 1:
+
+                    def turned_report(h: int, session: str = session) -> Progress:
+                        task = bar.add_task(f"describe {session} yaw {h}/{yaws}", total=None)
+                        return lambda done, total: bar.update(task, completed=done, total=total)
+
+                    new, kept = describe_session_turned(
+                        work, session, describer, yaws, turned_report
+                    )
+                    console.print(
+                        f"{session}: {yaws - 1} further headings, {new} descriptions made, "
+                        f"{kept} kept"
+                    )
     finally:
         if pool is not None:
             pool.close()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +31,7 @@ from gmld_logs.stages.merge_config import MergeConfig
 from gmld_logs.stages.metrics import Metrics
 from gmld_logs.stages.optimize import OptimizeResult, optimize
 from gmld_logs.stages.verify import VerifySummary, run_verify, verification_path
+from gmld_logs.stages.yaw_search import describe_session_turned
 from gmld_logs.tables import atomic_path, matrices_from_column, points_of, read_table
 
 F64 = NDArray[np.float64]
@@ -54,6 +56,13 @@ class MergeSummary:
     reused: dict[str, list[str]] = field(default_factory=dict)
     outputs: dict[str, Path] = field(default_factory=dict)
     accepted_by: dict[str, int] = field(default_factory=dict)  # loop closures by initial guess
+
+
+def _turned_stage(
+    report: Callable[[str], Callable[[int, int], None]], session: str, count: int, h: int
+) -> Callable[[int, int], None]:
+    """The progress callback of yaw hypothesis ``h`` of ``count`` of a session's describe."""
+    return report(f"describe {session} yaw {h}/{count}")
 
 
 def describer_spec(cfg: MergeConfig) -> DescriberSpec:
@@ -248,6 +257,7 @@ def run_merge(
         metrics.add("ingest", "keyframes", n, "count", session=s)
 
     method = cfg.describe.method
+    count = cfg.verify.yaw_hypotheses  # descriptions per keyframe: 1 plain, count - 1 turned
     with metrics.timed("describe"):
         workers = None
         if describer is None:
@@ -269,6 +279,16 @@ def run_merge(
                     workers=workers,
                 )
                 metrics.add("describe", "described", new, "count", session=s)
+                if count > 1:  # the further headings, in this process
+                    turned, _ = describe_session_turned(
+                        work,
+                        s,
+                        describer,
+                        count,
+                        partial(_turned_stage, report, s, count),
+                    )
+                    metrics.add("describe", "described_turned", turned, "count", session=s)
+                    new += turned
                 if new == 0:
                     reused["describe"].append(s)
         finally:

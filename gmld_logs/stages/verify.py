@@ -37,7 +37,7 @@ import hashlib
 import json
 import time
 from collections import Counter
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from itertools import combinations
 from pathlib import Path
@@ -60,8 +60,10 @@ from gmld_logs.geometry.gicp import (
     preprocess,
 )
 from gmld_logs.memory import release_freed_memory
+from gmld_logs.stages.correspondences import best_correspondences
 from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
 from gmld_logs.stages.scan_contexts import SCAN_CONTEXT, keyframes_path, read_scan_contexts
+from gmld_logs.stages.yaw_search import YawFit, turned_method
 from gmld_logs.tables import (
     atomic_path,
     check_table,
@@ -124,6 +126,15 @@ class VerifyConfig(BaseModel):
         description="Keyframes of a session pair held prepared at once (GICP clouds, "
         "descriptors): 384 held 15-18 GB of HDL-64E keyframes (kitti00-all); bounds memory, "
         "not results.",
+    )
+    yaw_hypotheses: int = Field(
+        1,
+        ge=1,
+        le=36,
+        description="Describe each keyframe at this many headings about its sensor and start "
+        "GICP from the hypothesis whose clique is largest (the describe stage then describes "
+        "every keyframe this many times). BALM, all 677 pairs (tools/eval_registration.py "
+        "--yaws 8): clique-SVD recall 81.4 % against 75.5 % with 1.",
     )
     initial_guesses: tuple[InitialGuess, ...] = Field(
         ("svd", "scan_context"),
@@ -236,6 +247,9 @@ class SessionInputs:
     descriptions: Mapping[int, KeyframeDescription]
     clouds: Mapping[int, CandidateCloud]
     places: Mapping[int, NDArray[np.float32]] = field(default_factory=dict)  # Scan Contexts
+    turned: Mapping[int, Sequence[KeyframeDescription]] = field(
+        default_factory=dict
+    )  # yaw hypotheses 1 .. K-1 of each keyframe (``VerifyConfig.yaw_hypotheses``)
 
     def rows(self, keyframes: Iterable[int]) -> NDArray[np.int64]:
         """Row of every keyframe in ``keyframes``/``T_odom_sensor``/``path_m``."""
@@ -289,26 +303,6 @@ _NAN6 = np.full((6, 6), np.nan)
 
 
 # --------------------------------------------------------------------------- per candidate
-def best_correspondences(
-    desc_a: KeyframeDescription, desc_b: KeyframeDescription, s: int
-) -> tuple[F64, F64]:
-    """Keypoints ``(src in b, dst in a)`` of the ``s`` smallest descriptor distances."""
-    fa = np.asarray(desc_a.descriptors, np.float32)
-    fb = np.asarray(desc_b.descriptors, np.float32)
-    if len(fa) == 0 or len(fb) == 0:
-        return np.zeros((0, 3)), np.zeros((0, 3))
-    d2 = (fa * fa).sum(1)[:, None] + (fb * fb).sum(1)[None] - 2.0 * (fa @ fb.T)
-    flat = d2.reshape(-1)
-    k = min(s, flat.size)
-    top = np.argpartition(flat, k - 1)[:k] if k < flat.size else np.arange(flat.size)
-    top = top[np.argsort(flat[top], kind="stable")]
-    ia, ib = np.divmod(top, len(fb))
-    return (
-        np.asarray(desc_b.keypoints, np.float64)[ib],
-        np.asarray(desc_a.keypoints, np.float64)[ia],
-    )
-
-
 def coarse_pose(src: F64, dst: F64, cfg: VerifyConfig) -> tuple[F64 | None, int]:
     """SVD pose ``T_a_b`` on the (filtered) correspondences and how many it used."""
     if cfg.correspondence_filter == "clique" and len(src) >= cfg.min_correspondences:
@@ -319,6 +313,19 @@ def coarse_pose(src: F64, dst: F64, cfg: VerifyConfig) -> tuple[F64 | None, int]
     if len(src) < cfg.min_correspondences:
         return None, len(src)
     return cons.kabsch(src, dst), len(src)
+
+
+def coarse_over_yaws(
+    sources: Sequence[KeyframeDescription], target: KeyframeDescription, cfg: VerifyConfig
+) -> YawFit:
+    """:func:`coarse_pose` of each yaw hypothesis of the source keyframe (``T_target_source``,
+    :mod:`.yaw_search`); the one that kept the most correspondences wins (the first on a tie)."""
+    best = YawFit(None, 0, 0)
+    for h, source in enumerate(sources):
+        T, used = coarse_pose(*best_correspondences(target, source, cfg.s), cfg)
+        if T is not None and used > best.support:
+            best = YawFit(T, h, used)
+    return best
 
 
 def yaw_guess(place_a: NDArray[np.floating], place_b: NDArray[np.floating]) -> F64:
@@ -379,12 +386,17 @@ def register_candidate(
     cloud_b: CandidateCloud,
     cfg: VerifyConfig,
     places: tuple[NDArray[np.floating], NDArray[np.floating]] | None = None,
+    turned_b: Sequence[KeyframeDescription] = (),
 ) -> Registration:
     """Register one candidate from each of ``cfg.initial_guesses`` in turn (``places``: both
     keyframes' Scan Context descriptors, needed by the ``scan_context`` guess) until one passes
-    the per-candidate checks; returns that one, else the first tried."""
-    src, dst = best_correspondences(desc_a, desc_b, cfg.s)
-    T_svd, used = coarse_pose(src, dst, cfg)
+    the per-candidate checks; returns that one, else the first tried. ``turned_b``: further
+    yaw hypotheses of ``b`` (:mod:`.yaw_search`); the svd guess is then the best of them all."""
+    if turned_b:
+        fit = coarse_over_yaws([desc_b, *turned_b], desc_a, cfg)
+        T_svd, used = fit.T, fit.support
+    else:
+        T_svd, used = coarse_pose(*best_correspondences(desc_a, desc_b, cfg.s), cfg)
     first: Registration | None = None
     for guess in cfg.initial_guesses:
         if guess == "svd":
@@ -509,6 +521,7 @@ def register_rows(
                 (_get(a.places, ka, a, "Scan Contexts"), _get(b.places, kb, b, "Scan Contexts"))
                 if "scan_context" in cfg.initial_guesses
                 else None,
+                _get(b.turned, kb, b, "yaw hypotheses") if cfg.yaw_hypotheses > 1 else (),
             )
         )
         if progress is not None:
@@ -634,7 +647,29 @@ def load_session_inputs(
     if needed and "scan_context" in cfg.initial_guesses:
         ids = np.asarray(needed, np.int64)
         places = dict(zip(needed, read_scan_contexts(work, session, ids), strict=True))
-    return SessionInputs(session, kf, T, path_m, descriptions, clouds, places)
+    turned = _turned_descriptions(work, session, method, needed, cfg.yaw_hypotheses)
+    return SessionInputs(session, kf, T, path_m, descriptions, clouds, places, turned)
+
+
+def _turned_descriptions(
+    work: Path, session: str, method: str, keyframes: list[int], count: int
+) -> dict[int, list[KeyframeDescription]]:
+    """Yaw hypotheses 1 .. count-1 of every keyframe in ``keyframes`` (empty when count is 1)."""
+    if count == 1 or not keyframes:
+        return {}
+    turned: dict[int, list[KeyframeDescription]] = {k: [] for k in keyframes}
+    for h in range(1, count):
+        path = descriptors_path(work, session, turned_method(method, h, count))
+        if not path.exists():
+            raise StageError(
+                f"{path}: no such descriptors table; verify.yaw_hypotheses {count} needs every "
+                f"keyframe described at {count} yaws: run `gmld merge` with the same setting, "
+                f"or `gmld describe WORK --yaws {count}`"
+            )
+        for k, d in read_descriptions(path, keyframes):
+            if k in turned:
+                turned[k].append(d)
+    return {k: d for k, d in turned.items() if len(d) == count - 1}
 
 
 def _selected(table: pa.Table) -> pa.Table:
@@ -732,12 +767,14 @@ class _Held:
         self._desc: dict[str, dict[int, KeyframeDescription]] = {}
         self._clouds: dict[str, dict[int, CandidateCloud]] = {}
         self._places: dict[str, dict[int, NDArray[np.float32]]] = {}
+        self._turned: dict[str, dict[int, Sequence[KeyframeDescription]]] = {}
 
     def odometry(self, session: str) -> SessionInputs:
         """The session's odometry (and whatever it holds now)."""
         if session not in self._base:
             self._base[session] = load_session_inputs(self.work, session, self.method, [], self.cfg)
             self._desc[session], self._clouds[session], self._places[session] = {}, {}, {}
+            self._turned[session] = {}
         base = self._base[session]
         return SessionInputs(
             session,
@@ -747,6 +784,7 @@ class _Held:
             self._desc[session],
             self._clouds[session],
             self._places[session],
+            self._turned[session],
         )
 
     def hold(
@@ -758,7 +796,8 @@ class _Held:
         for session, keys in need.items():
             self.odometry(session)
             dropped = False
-            for store in (self._desc[session], self._clouds[session], self._places[session]):
+            stores = (self._desc, self._clouds, self._places, self._turned)
+            for store in (kind[session] for kind in stores):
                 for k in [k for k in store if k not in keys]:
                     del store[k]
                     dropped = True
@@ -770,6 +809,7 @@ class _Held:
                 self._desc[session].update(got.descriptions)
                 self._clouds[session].update(got.clouds)
                 self._places[session].update(got.places)
+                self._turned[session].update(got.turned)
         return self.odometry(sa), self.odometry(sb)
 
 

@@ -7,21 +7,22 @@ turning its keypoints back into the sensor frame gives ``K`` descriptions of the
 one of them faces the target within ``180 / K`` deg. Each is registered from its ``s`` best
 correspondences, and the data choose among them, never the ground truth: the SVD pose with the
 most of its ``s`` correspondences within ``radius`` of their partners, or the largest clique of
-length-consistent correspondences.
+length-consistent correspondences (``verify.coarse_over_yaws``, the verify stage's coarse pose).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from gmld_logs.geometry import consistency as cons
-from gmld_logs.stages.describe import Describer, KeyframeDescription
-from gmld_logs.stages.verify import VerifyConfig, best_correspondences, coarse_pose
+from gmld_logs.stages.correspondences import best_correspondences
+from gmld_logs.stages.describe import Describer, KeyframeDescription, Progress, describe_session
 
 F64 = NDArray[np.float64]
 
@@ -48,16 +49,57 @@ def turned_back(found: KeyframeDescription, R: F64) -> KeyframeDescription:
     )
 
 
+def turned_method(method: str, hypothesis: int, count: int) -> str:
+    """Name under which the describe stage stores hypothesis ``hypothesis`` of ``count``."""
+    return f"{method}-yaw{hypothesis}of{count}"
+
+
+class TurnedDescriber:
+    """``base`` describing the cloud turned by hypothesis ``hypothesis`` of ``count`` about the
+    sensor's z, its keypoints, normals and covariances turned back into the sensor frame; a
+    describer of its own (``method``, ``model_id``), so the describe stage stores and reuses
+    its table like any other."""
+
+    def __init__(self, base: Describer, hypothesis: int, count: int) -> None:
+        if not 0 < hypothesis < count:
+            raise ValueError(f"yaw hypothesis {hypothesis} of {count}: need 0 < h < count")
+        self.base = base
+        self.R = yaw_rotations(count)[hypothesis]
+        self.method = turned_method(base.method, hypothesis, count)
+        self.model_id = f"{base.model_id}|yaw {hypothesis}/{count}"
+
+    def describe(self, points: NDArray[np.float32]) -> KeyframeDescription:
+        """The turned cloud's description, in the sensor frame."""
+        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        return turned_back(self.base.describe((pts @ self.R.T).astype(np.float32)), self.R)
+
+
+def describe_session_turned(
+    work: Path,
+    session: str,
+    describer: Describer,
+    count: int,
+    progress: Callable[[int], Progress | None] | None = None,
+) -> tuple[int, int]:
+    """The describe stage for hypotheses 1 .. count-1 of every keyframe of ``session`` (one
+    table each, reused like the plain one); ``progress(h)`` gives each pass its callback.
+    Returns ``(described now, reused)`` over all passes."""
+    new = kept = 0
+    for h in range(1, count):
+        turned = TurnedDescriber(describer, h, count)
+        n, k = describe_session(work, session, turned, progress(h) if progress else None)
+        new, kept = new + n, kept + k
+    return new, kept
+
+
 def describe_at_yaws(
     describer: Describer, points: NDArray[np.floating], count: int
 ) -> list[KeyframeDescription]:
-    """``count`` descriptions of ``points`` (sensor frame), the cloud turned by each of
-    ``yaw_rotations(count)`` before the describer sees it, every keypoint in the sensor frame."""
+    """``count`` descriptions of ``points`` (sensor frame): as logged, then by
+    :class:`TurnedDescriber` for each further hypothesis."""
     pts = np.asarray(points, np.float32).reshape(-1, 3)
     found = [describer.describe(pts)]  # as logged: exactly the plain description
-    for R in yaw_rotations(count)[1:]:
-        turned = (pts.astype(np.float64) @ R.T).astype(np.float32)
-        found.append(turned_back(describer.describe(turned), R))
+    found += [TurnedDescriber(describer, h, count).describe(pts) for h in range(1, count)]
     return found
 
 
@@ -95,18 +137,3 @@ def svd_over_yaws(
         if count > best.support:
             best = YawFit(T, h, count)
     return best if best.T is not None else YawFit(None, 0, 0)
-
-
-def coarse_over_yaws(
-    sources: Sequence[KeyframeDescription], target: KeyframeDescription, cfg: VerifyConfig
-) -> YawFit:
-    """The verify stage's coarse pose (max clique of length-consistent correspondences among
-    the ``cfg.s`` best, then SVD) per hypothesis; the one with the largest clique wins (the
-    first on a tie)."""
-    best = YawFit(None, 0, 0)
-    for h, source in enumerate(sources):
-        src, dst = best_correspondences(target, source, cfg.s)
-        T, used = coarse_pose(src, dst, cfg)
-        if T is not None and used > best.support:
-            best = YawFit(T, h, used)
-    return best

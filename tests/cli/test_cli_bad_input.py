@@ -341,7 +341,8 @@ def test_subprocess_truncated_mcap_no_traceback(tmp_path: Path) -> None:
 
 
 @pytest.mark.parametrize(
-    ("option", "value"), [("--crop-radius", "-1"), ("--crop-radius", "far"), ("--batch", "0")]
+    ("option", "value"),
+    [("--crop-radius", "-1"), ("--crop-radius", "far"), ("--batch", "0"), ("--yaws", "0")],
 )
 def test_describe_bad_option_values(
     option: str, value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]

@@ -97,6 +97,26 @@ def test_merge_writes_every_output_and_reuses_work(logs: list[Path], tmp_path: P
     assert pl.read_parquet(out / "merged_poses.parquet").height == sum(second.keyframes.values())
 
 
+def test_yaw_hypotheses_describe_every_keyframe_at_each_heading(
+    logs: list[Path], tmp_path: Path
+) -> None:
+    from gmld_logs.stages.describe import descriptors_path, read_descriptions
+    from gmld_logs.stages.yaw_search import turned_method
+
+    out = tmp_path / "out"
+    summary = run_merge(logs[:2], out, _config(yaw_hypotheses=3), describer=FpfhDescriber())  # type: ignore[arg-type]
+    metrics = pl.read_parquet(out / "metrics.parquet")
+    turned = metrics.filter(pl.col("metric") == "described_turned")
+    assert dict(zip(turned["session"], turned["value"], strict=True)) == {
+        s: 2.0 * n for s, n in summary.keyframes.items()
+    }
+    for s, n in summary.keyframes.items():
+        for h in (1, 2):
+            rows = read_descriptions(descriptors_path(out / "work", s, turned_method("fpfh", h, 3)))
+            assert [k for k, _ in rows] == list(range(n))
+    assert pl.read_parquet(out / "verification.parquet").height == summary.candidates
+
+
 def test_unconnected_session_is_reported_and_kept_in_its_frame(
     logs: list[Path], tmp_path: Path
 ) -> None:

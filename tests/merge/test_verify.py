@@ -16,7 +16,12 @@ from scipy.spatial.transform import Rotation
 
 from gmld_logs.errors import StageError
 from gmld_logs.geometry import se3
-from gmld_logs.stages.describe import KeyframeDescription, describe_session
+from gmld_logs.stages.describe import (
+    KeyframeDescription,
+    describe_session,
+    descriptors_path,
+    read_descriptions,
+)
 from gmld_logs.stages.verify import (
     VerifyConfig,
     _blocks,
@@ -27,9 +32,11 @@ from gmld_logs.stages.verify import (
     verification_path,
     verify_pair,
 )
+from gmld_logs.stages.yaw_search import turned_method
 from gmld_logs.tables import (
     matrices_from_column,
     points_column,
+    points_of,
     read_table,
     transforms_column,
     write_table,
@@ -401,3 +408,54 @@ def test_small_blocks_give_the_same_verification(scene: Scene) -> None:
     np.testing.assert_allclose(
         matrices_from_column(again["T_a_b"]), matrices_from_column(first["T_a_b"]), atol=1e-9
     )
+
+
+class _TableDescriber:
+    """A fixed description per keyframe cloud (by hash), under any method name."""
+
+    def __init__(self, method: str, table: dict[str, KeyframeDescription]) -> None:
+        self.method, self.model_id, self.table = method, "fake-1|turned", table
+
+    def describe(self, points: np.ndarray) -> KeyframeDescription:
+        return self.table[_hash(points)]
+
+
+def test_yaw_hypotheses_start_from_the_hypothesis_that_matches(tmp_path: Path) -> None:
+    """Plain descriptions that match nothing, and among B's further yaw hypotheses one whose
+    descriptors match: with ``yaw_hypotheses`` the svd start registers the true revisits (and
+    only from that hypothesis); without it, nothing is accepted; missing tables are named."""
+    good = build_scene(tmp_path / "good", share=0.3)
+    hopeless = build_scene(tmp_path / "hopeless", share=0.0)  # the same clouds (same seed)
+    count, right = 4, 2
+    cfg = VerifyConfig(pcm=False, initial_guesses=("svd",), yaw_hypotheses=count)
+    with pytest.raises(StageError, match=r"fake-yaw1of4\.parquet: no such descriptors table"):
+        load_session_inputs(hopeless.work, "B", METHOD, range(5), cfg)
+    for session in ("A", "B"):
+        kf = read_table("keyframes", hopeless.work / "keyframes" / f"{session}.parquet")
+        hashes = [_hash(points_of(p)) for p in kf["points"]]
+        for h in range(1, count):
+            source = good if (h == right and session == "B") else hopeless
+            found = dict(read_descriptions(descriptors_path(source.work, session, METHOD)))
+            table = {hashes[k]: found[k] for k in range(len(hashes))}
+            describe_session(
+                hopeless.work, session, _TableDescriber(turned_method(METHOD, h, count), table)
+            )
+    cands = read_table("candidates", candidates_path(hopeless.work, "A", "B", METHOD))
+    fates = {}
+    for k in (1, count):
+        c = cfg.model_copy(update={"yaw_hypotheses": k})
+        a = load_session_inputs(hopeless.work, "A", METHOD, range(4), c)
+        b = load_session_inputs(hopeless.work, "B", METHOD, range(5), c)
+        assert len(b.turned) == (5 if k > 1 else 0)
+        fates[k] = verify_pair(a, b, cands, c)
+    assert not any(fates[1]["accepted"].to_pylist())
+    out = fates[count]
+    T = matrices_from_column(out["T_a_b"])
+    pairs = list(zip(out["keyframe_a"].to_pylist(), out["keyframe_b"].to_pylist(), strict=True))
+    for i, pair in enumerate(pairs):
+        if pair == (0, 4):  # another city
+            assert not out["accepted"][i].as_py()
+            continue
+        assert out["reason"][i].as_py() == "accepted", pair
+        dt, dr = _errors(T[i], hopeless.truth[pair])
+        assert dt < 0.05 and dr < 0.2

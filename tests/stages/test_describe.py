@@ -239,3 +239,40 @@ def test_cuda_without_a_cuda_device_is_a_config_error() -> None:
         pytest.skip("this machine has a CUDA device")
     with pytest.raises(ConfigError, match="no CUDA device"):
         GmldDescriber(device="cuda")
+
+
+def test_turned_passes_store_one_reusable_table_per_hypothesis(work: Path, tmp_path: Path) -> None:
+    from gmld_logs.stages.yaw_search import describe_session_turned, turned_method, yaw_rotations
+
+    here = _copy(work, tmp_path / "turned")
+    d = CountingDescriber()
+    describe_session(here, "session_0", d)
+    assert describe_session_turned(here, "session_0", d, 4) == (9, 0)  # 3 headings x 3
+    assert describe_session_turned(here, "session_0", d, 4) == (0, 9)  # reused
+    plain = dict(read_descriptions(descriptors_path(here, "session_0", "counting")))
+    for h in (1, 2, 3):
+        path = descriptors_path(here, "session_0", turned_method("counting", h, 4))
+        for k, found in read_descriptions(path):
+            # keypoints (the cloud's first points) come back in the sensor frame; descriptors
+            # (their coordinates in the turned cloud) do not
+            np.testing.assert_allclose(found.keypoints, plain[k].keypoints, atol=1e-4)
+            turned = plain[k].keypoints.astype(np.float64) @ yaw_rotations(4)[h].T
+            np.testing.assert_allclose(found.descriptors[:, :3], turned, atol=1e-4)
+
+
+def test_cli_describe_with_yaws_writes_the_turned_table(work: Path, tmp_path: Path) -> None:
+    from gmld_logs.cli.main import main
+    from gmld_logs.stages.yaw_search import turned_method
+
+    here = _copy(work, tmp_path / "cli")
+    assert main(["describe", str(here), "--yaws", "2"]) == 0
+    plain = read_descriptions(descriptors_path(here, "session_0", "gmld"))
+    turned = read_descriptions(descriptors_path(here, "session_0", turned_method("gmld", 1, 2)))
+    assert [k for k, _ in turned] == [k for k, _ in plain] == [0, 1, 2]
+    from scipy.spatial import cKDTree
+
+    for (_, a), (_, b) in zip(plain, turned, strict=True):
+        # the keypoints of the cloud turned by 180 deg, turned back: near the plain ones
+        near, _ = cKDTree(a.keypoints).query(b.keypoints)
+        far, _ = cKDTree(a.keypoints).query(b.keypoints * np.array([-1.0, -1.0, 1.0]))
+        assert np.median(near) < 0.5 < np.median(far), (np.median(near), np.median(far))

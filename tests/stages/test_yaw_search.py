@@ -9,9 +9,8 @@ from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
 from gmld_logs.stages.describe import KeyframeDescription
-from gmld_logs.stages.verify import VerifyConfig
+from gmld_logs.stages.verify import VerifyConfig, coarse_over_yaws
 from gmld_logs.stages.yaw_search import (
-    coarse_over_yaws,
     describe_at_yaws,
     svd_over_yaws,
     turned_back,
