@@ -44,7 +44,7 @@ merge:
     clique_exact_limit: 100  # Max clique: exact search up to this many vertices after pruning.
     min_correspondences: 6  # Fewer consistent correspondences: rejected (svd).
     max_loaded_keyframes: 160  # Keyframes of a session pair held prepared at once (GICP clouds, descriptors): 384 held 15-18 GB of HDL-64E keyframes (kitti00-all); bounds memory, not results.
-    yaw_hypotheses: 1  # Describe each keyframe at this many headings about its sensor and start GICP from the hypothesis whose clique is largest (the describe stage then describes every keyframe this many times). BALM, all 677 pairs (tools/eval_registration.py --yaws 8): clique-SVD recall 81.4 % against 75.5 % with 1.
+    yaw_hypotheses: 1  # Describe each keyframe at this many headings about its sensor and start GICP from the hypothesis whose clique is largest (the describe stage then describes every keyframe this many times). BALM, all 677 pairs (tools/eval_registration.py --yaws 8): clique-SVD recall 81.4 % against 75.5 % with 1; BALM merge: the same 10 loop closures, describe 382 s against 59 s.
     initial_guesses: [svd, scan_context]  # GICP starts tried in turn until one passes: svd (descriptor correspondences, the paper) and scan_context (the Scan Context yaw, no translation).
     coarse_voxel: 1.0  # Voxel of the coarse GICP (m); null: no coarse stage.
     coarse_max_correspondence_distance: 2.0  # Coarse GICP correspondence distance (m).

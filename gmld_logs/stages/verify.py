@@ -134,7 +134,8 @@ class VerifyConfig(BaseModel):
         description="Describe each keyframe at this many headings about its sensor and start "
         "GICP from the hypothesis whose clique is largest (the describe stage then describes "
         "every keyframe this many times). BALM, all 677 pairs (tools/eval_registration.py "
-        "--yaws 8): clique-SVD recall 81.4 % against 75.5 % with 1.",
+        "--yaws 8): clique-SVD recall 81.4 % against 75.5 % with 1; BALM merge: the same 10 "
+        "loop closures, describe 382 s against 59 s.",
     )
     initial_guesses: tuple[InitialGuess, ...] = Field(
         ("svd", "scan_context"),
