@@ -50,11 +50,10 @@ from gmld_logs.model.pairs import (
 )
 from gmld_logs.model.registration import correspondence_inlier_ratio
 from gmld_logs.model.train import registration_errors
-from gmld_logs.stages.correspondences import best_correspondences
 from gmld_logs.stages.describe import Describer, KeyframeDescription
 from gmld_logs.stages.fpfh import FpfhDescriber
 from gmld_logs.stages.verify import VerifyConfig, coarse_over_yaws
-from gmld_logs.stages.yaw_search import describe_at_yaws, svd_over_yaws
+from gmld_logs.stages.yaw_search import correspondences_per_yaw, describe_at_yaws, svd_over_yaws
 from gmld_logs.tables import atomic_path, points_column, transforms_column
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -205,9 +204,10 @@ def evaluate(
             cache[j] = describe_at_yaws(describer, clouds[j], 1)
         sources, target = cache[i][:yaws], cache[j][0]
         T_gt = np.asarray(T_flat).reshape(4, 4)
-        fit = svd_over_yaws(sources, target, s)
+        pairs_h = correspondences_per_yaw(sources, target, s)
+        fit = svd_over_yaws(pairs_h)
         r, t = (np.inf, np.inf) if fit.T is None else registration_errors(fit.T, T_gt)
-        src, dst = best_correspondences(target, sources[fit.hypothesis], s)
+        src, dst = pairs_h[fit.hypothesis]
         inliers.append(
             correspondence_inlier_ratio(
                 torch.from_numpy(src), torch.from_numpy(dst), torch.from_numpy(T_gt)
@@ -216,7 +216,7 @@ def evaluate(
         re.append(r)
         te.append(t)
         chosen.append(fit.hypothesis)
-        coarse = coarse_over_yaws(sources, target, cfg)  # clique-filtered SVD, still no GICP
+        coarse = coarse_over_yaws(pairs_h, cfg)  # clique-filtered SVD, still no GICP
         r, t = (np.inf, np.inf) if coarse.T is None else registration_errors(coarse.T, T_gt)
         re_c.append(r)
         te_c.append(t)

@@ -63,7 +63,12 @@ from gmld_logs.memory import release_freed_memory
 from gmld_logs.stages.correspondences import best_correspondences
 from gmld_logs.stages.describe import KeyframeDescription, descriptors_path, read_descriptions
 from gmld_logs.stages.scan_contexts import SCAN_CONTEXT, keyframes_path, read_scan_contexts
-from gmld_logs.stages.yaw_search import YawFit, turned_method
+from gmld_logs.stages.yaw_search import (
+    Correspondences,
+    YawFit,
+    correspondences_per_yaw,
+    turned_method,
+)
 from gmld_logs.tables import (
     atomic_path,
     check_table,
@@ -316,14 +321,13 @@ def coarse_pose(src: F64, dst: F64, cfg: VerifyConfig) -> tuple[F64 | None, int]
     return cons.kabsch(src, dst), len(src)
 
 
-def coarse_over_yaws(
-    sources: Sequence[KeyframeDescription], target: KeyframeDescription, cfg: VerifyConfig
-) -> YawFit:
-    """:func:`coarse_pose` of each yaw hypothesis of the source keyframe (``T_target_source``,
-    :mod:`.yaw_search`); the one that kept the most correspondences wins (the first on a tie)."""
+def coarse_over_yaws(pairs: Correspondences, cfg: VerifyConfig) -> YawFit:
+    """:func:`coarse_pose` of each yaw hypothesis' correspondences (``correspondences_per_yaw``
+    of the source keyframe's hypotheses and the target, :mod:`.yaw_search`): ``T_target_source``
+    of the one that kept the most correspondences (the first on a tie)."""
     best = YawFit(None, 0, 0)
-    for h, source in enumerate(sources):
-        T, used = coarse_pose(*best_correspondences(target, source, cfg.s), cfg)
+    for h, (src, dst) in enumerate(pairs):
+        T, used = coarse_pose(src, dst, cfg)
         if T is not None and used > best.support:
             best = YawFit(T, h, used)
     return best
@@ -394,7 +398,7 @@ def register_candidate(
     the per-candidate checks; returns that one, else the first tried. ``turned_b``: further
     yaw hypotheses of ``b`` (:mod:`.yaw_search`); the svd guess is then the best of them all."""
     if turned_b:
-        fit = coarse_over_yaws([desc_b, *turned_b], desc_a, cfg)
+        fit = coarse_over_yaws(correspondences_per_yaw([desc_b, *turned_b], desc_a, cfg.s), cfg)
         T_svd, used = fit.T, fit.support
     else:
         T_svd, used = coarse_pose(*best_correspondences(desc_a, desc_b, cfg.s), cfg)

@@ -119,17 +119,22 @@ def support(src: F64, dst: F64, T: F64, radius: float) -> int:
     return int((np.linalg.norm(moved - dst, axis=1) < radius).sum())
 
 
-def svd_over_yaws(
-    sources: Sequence[KeyframeDescription],
-    target: KeyframeDescription,
-    s: int = 256,
-    radius: float = 0.6,
-) -> YawFit:
-    """SVD on each hypothesis' ``s`` best correspondences; the pose that the most of them
-    support (within ``radius``) wins, the first on a tie."""
+Correspondences = list[tuple[F64, F64]]
+
+
+def correspondences_per_yaw(
+    sources: Sequence[KeyframeDescription], target: KeyframeDescription, s: int
+) -> Correspondences:
+    """Per hypothesis the keypoints ``(in source, in target)`` of its ``s`` best descriptor
+    pairs, computed once for every estimator that chooses among them."""
+    return [best_correspondences(target, source, s) for source in sources]
+
+
+def svd_over_yaws(pairs: Correspondences, radius: float = 0.6) -> YawFit:
+    """SVD on each hypothesis' correspondences (:func:`correspondences_per_yaw`); the pose that
+    the most of them support (within ``radius``) wins, the first on a tie."""
     best = YawFit(None, 0, -1)
-    for h, source in enumerate(sources):
-        src, dst = best_correspondences(target, source, s)
+    for h, (src, dst) in enumerate(pairs):
         T = cons.kabsch(src, dst)
         if T is None:
             continue

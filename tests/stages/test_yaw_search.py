@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from gmld_logs.stages.describe import KeyframeDescription
 from gmld_logs.stages.verify import VerifyConfig, coarse_over_yaws
 from gmld_logs.stages.yaw_search import (
+    correspondences_per_yaw,
     describe_at_yaws,
     svd_over_yaws,
     turned_back,
@@ -85,15 +86,18 @@ def test_the_hypothesis_facing_the_target_wins(yaw_deg: float) -> None:
     describer = _FacingDescriber()
     target = describer.describe(dst)
     expected = round((yaw_deg % 360.0) / 90.0)
+    pairs = correspondences_per_yaw(describe_at_yaws(describer, src, 4), target, 256)
     for fit in (
-        svd_over_yaws(describe_at_yaws(describer, src, 4), target, s=256),
-        coarse_over_yaws(describe_at_yaws(describer, src, 4), target, VerifyConfig(s=256)),
+        svd_over_yaws(pairs),
+        coarse_over_yaws(pairs, VerifyConfig(s=256)),
     ):
         assert fit.hypothesis == expected
         assert fit.T is not None
         re, te = _errors(fit.T, T_true)
         assert re < 1e-3 and te < 1e-3
-    only_as_logged = svd_over_yaws(describe_at_yaws(describer, src, 1), target, s=256)
+    only_as_logged = svd_over_yaws(
+        correspondences_per_yaw(describe_at_yaws(describer, src, 1), target, 256)
+    )
     assert only_as_logged.T is not None
     assert _errors(only_as_logged.T, T_true)[0] > 5.0  # the clouds face apart: it fails
 
@@ -107,5 +111,6 @@ def test_no_pose_without_correspondences() -> None:
     )
     src, _, _ = _pair(0.0)
     sources = describe_at_yaws(_FacingDescriber(), src, 2)
-    assert svd_over_yaws(sources, empty).T is None
-    assert coarse_over_yaws(sources, empty, VerifyConfig()).T is None
+    pairs = correspondences_per_yaw(sources, empty, 256)
+    assert svd_over_yaws(pairs).T is None
+    assert coarse_over_yaws(pairs, VerifyConfig()).T is None
