@@ -21,6 +21,7 @@ merge:
     batch: 1  # Keyframes prepared (voxelised, neighbour pyramid built) ahead of the model by as many threads; 1: one at a time.
     workers: 1  # Processes describing keyframes at once on the CPU, each with its share of torch's threads (1: the stage's own process with all of them). On 2 cores, 2 workers of one thread described kitti00-all keyframes 13-15 % faster (0.31-0.34 s against 0.37-0.39 s a keyframe) after a start of about 4 s.
     crop_radius: training  # Describe only the points within this distance of the sensor (m); training: the radius the weights were trained with (40 m for the shipped ones); null: all points. tools/eval_registration.py, 30 pairs per set: SVD recall 63/83/3 % uncropped, 93/90/13 % at 40 m (suburban-102, urban-101, BALM), and 0.33 s a HDL-64E keyframe instead of 0.80 s.
+    yaw_average: 1  # Describe every keyframe at this many headings about its sensor and give each keypoint of the cloud as logged the mean of its descriptors over them (learned descriptors only; the stage then runs the model this many times a keyframe). BALM, all 677 pairs (tools/eval_registration.py --yaw-average 8): SVD recall 56.3 % against 38.4 % with 1, clique-SVD 82.3 % against 75.5 %.
   candidates:
     method: gmld  # Descriptor method (gmld or fpfh).
     s: 256  # Smallest descriptor distances averaged.

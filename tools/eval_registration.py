@@ -3,7 +3,7 @@
 Usage: .venv/bin/python tools/eval_registration.py [--model PATH] [--sim data/val] [--balm DIR]
        [--max-pairs 200] [--methods gmld,fpfh] [--crop-radius 40] [--noise SIGMA]
        [--pairs-out PAIRS.parquet] [--orient sensor|random-yaw|true-yaw|true-level|true-world]
-       [--yaws K]
+       [--yaws K] [--yaw-average K]
 Pairs: all keyframe pairs within 5 m in the ground truth (inter-session, plus intra-session
 revisits at least 30 keyframes apart). Prints recall (RE < 5 deg and TE < 2 m), mean TE and RE
 of the recalled pairs, per data set and method, as a Markdown table. Two estimators per method:
@@ -20,7 +20,9 @@ heading, level, or both (`true-world`: every cloud in the world's axes). `--yaws
 method, not a diagnostic: each pair's source cloud is described at K headings about its sensor,
 and each estimator keeps the hypothesis its own consensus prefers (svd: the most of the s
 correspondences within 0.6 m under its pose; svd+clique: the largest clique), never reading the
-ground truth (gmld_logs/stages/yaw_search.py).
+ground truth (gmld_logs/stages/yaw_search.py). `--yaw-average K` is a method too: every cloud
+(source and target) is described at K headings and each keypoint of the cloud as logged takes
+the mean of its descriptors over them (`describe.yaw_average`); one pose per estimator.
 """
 
 from __future__ import annotations
@@ -53,7 +55,12 @@ from gmld_logs.model.train import registration_errors
 from gmld_logs.stages.describe import Describer, KeyframeDescription
 from gmld_logs.stages.fpfh import FpfhDescriber
 from gmld_logs.stages.verify import VerifyConfig, coarse_over_yaws
-from gmld_logs.stages.yaw_search import correspondences_per_yaw, describe_at_yaws, svd_over_yaws
+from gmld_logs.stages.yaw_search import (
+    averaged_over_yaws,
+    correspondences_per_yaw,
+    describe_at_yaws,
+    svd_over_yaws,
+)
 from gmld_logs.tables import atomic_path, points_column, transforms_column
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -293,11 +300,23 @@ def main() -> None:
         help="Describe each pair's source cloud at this many yaws about its sensor and keep the "
         "best-supported pose (gmld_logs/stages/yaw_search.py); 1: as logged only.",
     )
+    parser.add_argument(
+        "--yaw-average",
+        type=int,
+        default=1,
+        help="Average every keypoint's learned descriptor over this many headings of its cloud "
+        "(gmld_logs/stages/yaw_search.py); 1: as logged only.",
+    )
     args = parser.parse_args()
     if args.yaws < 1:
         parser.error(f"--yaws {args.yaws}: need at least 1")
+    if args.yaw_average < 1:
+        parser.error(f"--yaw-average {args.yaw_average}: need at least 1")
     gmld = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
-    methods: dict[str, Describer] = {"gmld": gmld, "fpfh": FpfhDescriber(gmld)}
+    methods: dict[str, Describer] = {
+        "gmld": averaged_over_yaws(gmld, args.yaw_average),
+        "fpfh": FpfhDescriber(gmld),
+    }
     balm = args.balm if args.balm.is_dir() else None
     print(
         "| data | method | estimator | pairs | recall | TE (m) | RE (deg) "

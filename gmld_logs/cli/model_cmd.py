@@ -95,6 +95,15 @@ def describe(
             max=36,
         ),
     ] = 1,
+    yaw_average: Annotated[
+        int,
+        typer.Option(
+            help="Average each keypoint's learned descriptor over this many headings of its "
+            "cloud (describe.yaw_average; the model runs this many times a keyframe).",
+            min=1,
+            max=36,
+        ),
+    ] = 1,
 ) -> int:
     """Keypoints and local descriptors for every keyframe -> WORK/descriptors/.
 
@@ -104,25 +113,29 @@ def describe(
     from gmld_logs.model.describer import GmldDescriber
     from gmld_logs.stages.describe import Describer, Progress, describe_session
     from gmld_logs.stages.fpfh import FpfhDescriber
-    from gmld_logs.stages.yaw_search import describe_session_turned
+    from gmld_logs.stages.yaw_search import averaged_over_yaws, describe_session_turned
 
+    if method not in ("gmld", "fpfh"):
+        raise ConfigError(f"--method {method}: choose gmld or fpfh")
+    if method == "fpfh" and yaw_average > 1:
+        raise ConfigError(
+            "--yaw-average applies to the learned descriptors (--method gmld); FPFH's do not "
+            "depend on the cloud's heading"
+        )
     radius = _crop_radius(crop_radius)
     sessions = sorted(p.stem for p in (work / "keyframes").glob("*.parquet"))
     if not sessions:
         raise StageError(f"{work}: no keyframes tables; run `gmld ingest LOG... -o {work}` first")
     gmld = GmldDescriber(model, device, crop_radius=radius)
-    describer: Describer
-    if method == "gmld":
-        describer = gmld
-    elif method == "fpfh":
-        describer = FpfhDescriber(gmld)
-    else:
-        raise ConfigError(f"--method {method}: choose gmld or fpfh")
+    describer: Describer = (
+        averaged_over_yaws(gmld, yaw_average) if method == "gmld" else FpfhDescriber(gmld)
+    )
     pool = None
     if workers > 1:
         from gmld_logs.stages.describe_workers import DescriberSpec, DescribeWorkers
 
-        spec = DescriberSpec("gmld" if method == "gmld" else "fpfh", model, device, radius)
+        kind: Literal["gmld", "fpfh"] = "gmld" if method == "gmld" else "fpfh"
+        spec = DescriberSpec(kind, model, device, radius, yaw_average)
         pool = DescribeWorkers.sharing_threads(spec, workers)
     console = Console(highlight=False)
     try:

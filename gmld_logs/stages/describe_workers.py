@@ -38,14 +38,18 @@ class DescriberSpec:
     model: Path | None
     device: str
     crop_radius: float | Literal["training"] | None
+    yaw_average: int = 1  # learned descriptors averaged over this many yaws (1: as logged)
 
     def build(self) -> Describer:
         """The describer (model weights loaded from ``model`` or the shipped file)."""
         from gmld_logs.model.describer import GmldDescriber
         from gmld_logs.stages.fpfh import FpfhDescriber
+        from gmld_logs.stages.yaw_search import averaged_over_yaws
 
         gmld = GmldDescriber(self.model, self.device, crop_radius=self.crop_radius)
-        return gmld if self.method == "gmld" else FpfhDescriber(gmld)
+        if self.method == "fpfh":
+            return FpfhDescriber(gmld)
+        return averaged_over_yaws(gmld, self.yaw_average)
 
 
 _WORKER: dict[str, Describer] = {}  # this worker process's describer, under "describer"

@@ -68,7 +68,7 @@ def _turned_stage(
 def describer_spec(cfg: MergeConfig) -> DescriberSpec:
     """The describer the configuration asks for, as the describe workers build it."""
     d = cfg.describe
-    return DescriberSpec(d.method, d.model, d.device, d.crop_radius)
+    return DescriberSpec(d.method, d.model, d.device, d.crop_radius, d.yaw_average)
 
 
 def make_describer(cfg: MergeConfig) -> Describer:

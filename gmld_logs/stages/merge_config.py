@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Literal
 
-from pydantic import BaseModel, ConfigDict, Field, field_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 from gmld_logs.ingest.options import IngestOptions
 from gmld_logs.stages.candidates import CandidatesConfig
@@ -44,12 +44,32 @@ class DescribeConfig(BaseModel):
         "keyframe instead of 0.80 s.",
     )
 
+    yaw_average: int = Field(
+        1,
+        ge=1,
+        le=36,
+        description="Describe every keyframe at this many headings about its sensor and give "
+        "each keypoint of the cloud as logged the mean of its descriptors over them (learned "
+        "descriptors only; the stage then runs the model this many times a keyframe). BALM, "
+        "all 677 pairs (tools/eval_registration.py --yaw-average 8): SVD recall 56.3 % against "
+        "38.4 % with 1, clique-SVD 82.3 % against 75.5 %.",
+    )
+
     @field_validator("crop_radius")
     @classmethod
     def _positive_radius(cls, value: float | str | None) -> float | str | None:
         if isinstance(value, float | int) and value <= 0:
             raise ValueError("must be positive (metres), 'training' or null")
         return value
+
+    @model_validator(mode="after")
+    def _average_learned_only(self) -> DescribeConfig:
+        if self.method == "fpfh" and self.yaw_average > 1:
+            raise ValueError(
+                "yaw_average applies to the learned descriptors (method gmld); FPFH's do not "
+                "depend on the cloud's heading: set yaw_average to 1"
+            )
+        return self
 
 
 class OutputConfig(BaseModel):

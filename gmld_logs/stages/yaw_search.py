@@ -1,4 +1,4 @@
-"""Registration over yaw hypotheses: describe one cloud at several headings, keep the best fit.
+"""Registration over yaw hypotheses, and descriptors averaged over yaws.
 
 The learned descriptors are only roughly invariant to a turn about the sensor's z axis (trained
 with a random yaw, they still match best when two clouds face the same way: docs/model.md,
@@ -8,6 +8,11 @@ one of them faces the target within ``180 / K`` deg. Each is registered from its
 correspondences, and the data choose among them, never the ground truth: the SVD pose with the
 most of its ``s`` correspondences within ``radius`` of their partners, or the largest clique of
 length-consistent correspondences (``verify.coarse_over_yaws``, the verify stage's coarse pose).
+
+:class:`YawAveragedDescriber` uses the same turned descriptions the other way: every keypoint of
+the cloud as logged takes the mean of its descriptor and of the nearest keypoint's descriptor
+in each turned description (within ``radius``), so each cloud's descriptors depend less on
+where it points and no choice among poses is left (``describe.yaw_average``).
 """
 
 from __future__ import annotations
@@ -18,6 +23,7 @@ from pathlib import Path
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
 from gmld_logs.geometry import consistency as cons
@@ -101,6 +107,53 @@ def describe_at_yaws(
     found = [describer.describe(pts)]  # as logged: exactly the plain description
     found += [TurnedDescriber(describer, h, count).describe(pts) for h in range(1, count)]
     return found
+
+
+def average_over_yaws(
+    found: Sequence[KeyframeDescription], radius: float = 0.6
+) -> KeyframeDescription:
+    """The first description's keypoints, normals and covariances; each keypoint's descriptor
+    the L2-normalised mean of its own and of the nearest keypoint's in every further
+    description (all in one frame), where that lies within ``radius``."""
+    if not found:
+        raise ValueError("average_over_yaws: no descriptions")
+    first = found[0]
+    kp = np.asarray(first.keypoints, np.float64).reshape(-1, 3)
+    total = np.asarray(first.descriptors, np.float64).copy()
+    for other in found[1:]:
+        if len(kp) == 0 or len(other.keypoints) == 0:
+            continue
+        dist, idx = cKDTree(np.asarray(other.keypoints, np.float64)).query(kp)
+        near = dist < radius
+        total[near] += np.asarray(other.descriptors, np.float64)[idx[near]]
+    norm = np.linalg.norm(total, axis=1, keepdims=True)
+    total = total / np.where(norm > 0, norm, 1.0)
+    return KeyframeDescription(
+        first.keypoints, total.astype(np.float32), first.covariances, first.normals
+    )
+
+
+class YawAveragedDescriber:
+    """``base`` with every keypoint's descriptor averaged over ``count`` yaws of the cloud
+    (:func:`describe_at_yaws`, :func:`average_over_yaws`): the keypoints stay those of the
+    cloud as logged. The same ``method`` (its tables are the method's), another ``model_id``,
+    so the describe stage redescribes what ``base`` alone described."""
+
+    def __init__(self, base: Describer, count: int, radius: float = 0.6) -> None:
+        if count < 2:
+            raise ValueError(f"yaw average: need at least 2 yaws, got {count}")
+        self.base, self.count, self.radius = base, count, radius
+        self.method = base.method
+        self.model_id = f"{base.model_id}|yaw average {count} within {radius:g} m"
+
+    def describe(self, points: NDArray[np.float32]) -> KeyframeDescription:
+        """The cloud's keypoints with descriptors averaged over the yaws."""
+        return average_over_yaws(describe_at_yaws(self.base, points, self.count), self.radius)
+
+
+def averaged_over_yaws(base: Describer, count: int) -> Describer:
+    """``base`` itself for ``count`` 1, else :class:`YawAveragedDescriber`."""
+    return base if count == 1 else YawAveragedDescriber(base, count)
 
 
 @dataclass(frozen=True)

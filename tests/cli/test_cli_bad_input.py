@@ -342,7 +342,13 @@ def test_subprocess_truncated_mcap_no_traceback(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize(
     ("option", "value"),
-    [("--crop-radius", "-1"), ("--crop-radius", "far"), ("--batch", "0"), ("--yaws", "0")],
+    [
+        ("--crop-radius", "-1"),
+        ("--crop-radius", "far"),
+        ("--batch", "0"),
+        ("--yaws", "0"),
+        ("--yaw-average", "0"),
+    ],
 )
 def test_describe_bad_option_values(
     option: str, value: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
@@ -351,4 +357,15 @@ def test_describe_bad_option_values(
     assert code != 0
     assert len(err.splitlines()) == 1, err
     assert option in err
+    assert "Traceback" not in out + err
+
+
+def test_describe_fpfh_with_a_yaw_average_is_refused(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code, out, err = run_gmld(
+        capsys, "describe", tmp_path, "--method", "fpfh", "--yaw-average", "2"
+    )
+    assert code != 0
+    assert len(err.splitlines()) == 1 and "--yaw-average" in err, err
     assert "Traceback" not in out + err

@@ -157,3 +157,18 @@ def test_describe_workers_need_the_configured_describer(logs: list[Path], tmp_pa
     cfg = cfg.model_copy(update={"describe": cfg.describe.model_copy(update={"workers": 2})})  # type: ignore[attr-defined]
     with pytest.raises(ConfigError, match="workers"):
         run_merge(logs[:2], tmp_path / "out", cfg, describer=FpfhDescriber())  # type: ignore[arg-type]
+
+
+def test_yaw_average_builds_an_averaging_describer_for_the_learned_model_only() -> None:
+    from gmld_logs.stages.merge import describer_spec, make_describer
+    from gmld_logs.stages.yaw_search import YawAveragedDescriber
+
+    cfg = load_merge_config(ROOT / "pipelines" / "merge.yaml", {"describe": {"yaw_average": 3}})
+    assert describer_spec(cfg).yaw_average == 3  # the describe workers build the same
+    built = make_describer(cfg)
+    assert isinstance(built, YawAveragedDescriber) and built.count == 3
+    assert built.method == "gmld"
+    with pytest.raises(ConfigError, match="yaw_average"):
+        load_merge_config(
+            ROOT / "pipelines" / "merge.yaml", {"describe": {"method": "fpfh", "yaw_average": 2}}
+        )

@@ -276,3 +276,25 @@ def test_cli_describe_with_yaws_writes_the_turned_table(work: Path, tmp_path: Pa
         near, _ = cKDTree(a.keypoints).query(b.keypoints)
         far, _ = cKDTree(a.keypoints).query(b.keypoints * np.array([-1.0, -1.0, 1.0]))
         assert np.median(near) < 0.5 < np.median(far), (np.median(near), np.median(far))
+
+
+def test_cli_describe_with_a_yaw_average_redescribes_the_same_keypoints(
+    work: Path, tmp_path: Path
+) -> None:
+    import pyarrow.parquet as pq
+
+    from gmld_logs.cli.main import main
+
+    here = _copy(work, tmp_path / "cli")
+    path = descriptors_path(here, "session_0", "gmld")
+    assert main(["describe", str(here)]) == 0
+    plain = read_descriptions(path)
+    assert main(["describe", str(here), "--yaw-average", "2"]) == 0
+    models = set(pq.read_table(path, columns=["model_id"])["model_id"].to_pylist())
+    assert len(models) == 1 and "yaw average 2" in models.pop()  # redescribed, not kept
+    averaged = read_descriptions(path)
+    assert [k for k, _ in averaged] == [k for k, _ in plain] == [0, 1, 2]
+    for (_, a), (_, b) in zip(plain, averaged, strict=True):
+        assert np.array_equal(a.keypoints, b.keypoints)  # the cloud as logged keeps them
+        assert not np.allclose(a.descriptors, b.descriptors)
+        assert np.allclose(np.linalg.norm(b.descriptors, axis=1), 1.0, atol=1e-5)

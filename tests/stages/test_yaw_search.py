@@ -1,16 +1,22 @@
 """Yaw hypotheses: descriptions of a turned cloud come back in the sensor frame, and the data
-(never the ground truth) pick the hypothesis that faces the target."""
+(never the ground truth) pick the hypothesis that faces the target. Yaw averages: descriptors
+averaged over the headings no longer depend on where the cloud points."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
+import torch
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from gmld_logs.model.registration import register_from_descriptors
 from gmld_logs.stages.describe import KeyframeDescription
 from gmld_logs.stages.verify import VerifyConfig, coarse_over_yaws
 from gmld_logs.stages.yaw_search import (
+    YawAveragedDescriber,
+    average_over_yaws,
+    averaged_over_yaws,
     correspondences_per_yaw,
     describe_at_yaws,
     svd_over_yaws,
@@ -31,7 +37,20 @@ class _FacingDescriber:
         n = len(pts)
         normals = np.tile(np.array([1.0, 0.0, 0.0], np.float32), (n, 1))
         cov = np.tile(np.diag(np.array([1.0, 2.0, 3.0], np.float32)), (n, 1, 1))
-        return KeyframeDescription(pts.copy(), pts - pts.mean(0), cov, normals)
+        return KeyframeDescription(pts.copy(), self.features(pts - pts.mean(0)), cov, normals)
+
+    @staticmethod
+    def features(centred: NDArray[np.float32]) -> NDArray[np.float32]:
+        return centred
+
+
+class _FacingSquaresDescriber(_FacingDescriber):
+    """As :class:`_FacingDescriber` with the squared coordinates too, so that its mean over
+    quarter turns still tells the points apart."""
+
+    @staticmethod
+    def features(centred: NDArray[np.float32]) -> NDArray[np.float32]:
+        return np.concatenate([centred, centred**2 / 10.0], axis=1)
 
 
 def _turn(yaw_deg: float, t: tuple[float, float, float] = (0.0, 0.0, 0.0)) -> NDArray[np.float64]:
@@ -114,3 +133,66 @@ def test_no_pose_without_correspondences() -> None:
     pairs = correspondences_per_yaw(sources, empty, 256)
     assert svd_over_yaws(pairs).T is None
     assert coarse_over_yaws(pairs, VerifyConfig()).T is None
+
+
+def _description(kp: list[list[float]], de: list[list[float]]) -> KeyframeDescription:
+    n = len(kp)
+    return KeyframeDescription(
+        np.asarray(kp, np.float32),
+        np.asarray(de, np.float32),
+        np.zeros((n, 3, 3), np.float32),
+        np.zeros((n, 3), np.float32),
+    )
+
+
+def test_average_takes_the_nearest_keypoint_within_the_radius() -> None:
+    first = _description([[0, 0, 0], [10, 0, 0]], [[1, 0], [0, 1]])
+    near = _description([[0.2, 0, 0], [13, 0, 0]], [[0, 1], [1, 0]])  # 0.2 m / 3 m away
+    mean = average_over_yaws([first, near], radius=0.6)
+    assert np.array_equal(mean.keypoints, first.keypoints)
+    assert np.allclose(mean.descriptors, [[0.5**0.5, 0.5**0.5], [0, 1]])  # second: only its own
+    assert np.allclose(average_over_yaws([first, near], radius=5.0).descriptors[1], [0.5**0.5] * 2)
+    assert np.array_equal(average_over_yaws([first]).descriptors, first.descriptors)
+    with pytest.raises(ValueError, match="no descriptions"):
+        average_over_yaws([])
+
+
+def test_averaged_descriptors_do_not_depend_on_the_heading() -> None:
+    src, dst, _ = _pair(90.0)
+    describer = YawAveragedDescriber(_FacingSquaresDescriber(), 4)
+    a, b = describer.describe(src), describer.describe(dst)
+    assert np.array_equal(a.keypoints, src)  # the cloud as logged keeps its keypoints
+    assert np.allclose(a.descriptors, b.descriptors, atol=1e-5)  # a quarter turn: the same
+    plain = _FacingSquaresDescriber()
+    assert not np.allclose(plain.describe(src).descriptors, plain.describe(dst).descriptors)
+
+
+@pytest.mark.parametrize("yaw_deg", [90.0, 180.0])
+def test_averaged_descriptors_register_clouds_that_face_apart(yaw_deg: float) -> None:
+    src, dst, T_true = _pair(yaw_deg)
+
+    def register(describer: object) -> tuple[float, float]:
+        a, b = describer.describe(src), describer.describe(dst)  # type: ignore[attr-defined]
+        T, _ = register_from_descriptors(
+            torch.from_numpy(a.keypoints),
+            torch.from_numpy(a.descriptors),
+            torch.from_numpy(b.keypoints),
+            torch.from_numpy(b.descriptors),
+            s=256,
+        )
+        return _errors(T.double().numpy(), T_true)
+
+    re, te = register(YawAveragedDescriber(_FacingSquaresDescriber(), 4))
+    assert re < 1e-2 and te < 1e-2
+    assert register(_FacingSquaresDescriber())[0] > 5.0  # as logged: it fails
+
+
+def test_yaw_averaged_describer_names() -> None:
+    base = _FacingDescriber()
+    assert averaged_over_yaws(base, 1) is base
+    averaged = averaged_over_yaws(base, 8)
+    assert isinstance(averaged, YawAveragedDescriber)
+    assert averaged.method == "facing"  # the method's tables, redescribed: another model_id
+    assert averaged.model_id != base.model_id and "yaw average 8" in averaged.model_id
+    with pytest.raises(ValueError, match="at least 2"):
+        YawAveragedDescriber(base, 1)
