@@ -2,7 +2,7 @@
 
 Usage: .venv/bin/python tools/bench_describe.py [--model PATH] [--threads 2] [--device cpu]
     [--keyframes 8] [--repeat 1] [--embedding lookup|exact] [--profile 0] [--default-heap]
-    [--crop-radius 40] [--stage-batches 1,2,4 [--rounds 2]]
+    [--crop-radius 40] [--stage-batches 1,2,4 [--rounds 2]] [--yaw-average K]
 Prints per-keyframe time (median of the runs after one warm-up; ``--repeat`` passes over the
 keyframes), points, keypoints and the process's peak resident memory. ``--embedding exact`` runs
 the transformer's exact geometric embedding instead of its lookup tables (for comparisons);
@@ -10,7 +10,8 @@ the transformer's exact geometric embedding instead of its lookup tables (for co
 keyframes run inside :func:`gmld_logs.memory.kept_heap`, as in the describe stage;
 ``--default-heap`` leaves glibc's defaults (page faults: see the printed minor faults).
 ``--stage-batches 1,2,4`` then times the whole describe stage on the same keyframes for each
-``--batch`` value (``--rounds`` passes, alternating).
+``--batch`` value (``--rounds`` passes, alternating). ``--yaw-average K`` times the describer
+of ``describe.yaw_average: K`` (K passes of the model over each keyframe, then the average).
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from gmld_logs.model.describer import GmldDescriber
 from gmld_logs.model.pairs import crop_cloud
 from gmld_logs.sim.simulate import SimulateOptions, simulate
 from gmld_logs.stages.describe import describe_session, descriptors_path, read_descriptions
+from gmld_logs.stages.yaw_search import averaged_over_yaws
 
 
 def main() -> None:
@@ -57,7 +59,19 @@ def main() -> None:
         help="Then time the whole describe stage with each of these --batch values (e.g. 1,2,4).",
     )
     parser.add_argument("--rounds", type=int, default=2, help="Stage passes per batch value.")
+    parser.add_argument(
+        "--yaw-average",
+        type=int,
+        default=1,
+        help="Time the descriptors averaged over this many yaws (describe.yaw_average).",
+    )
     args = parser.parse_args()
+    if args.yaw_average < 1:
+        parser.error(f"--yaw-average {args.yaw_average}: need at least 1")
+    if args.yaw_average > 1 and (args.profile or args.stage_batches):
+        parser.error(
+            "--yaw-average times single keyframes only: leave out --profile/--stage-batches"
+        )
     torch.set_num_threads(args.threads)
     with tempfile.TemporaryDirectory() as tmp:
         run(args, Path(tmp))
@@ -81,14 +95,15 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     clouds = [np.asarray(p, np.float32) for p in kf["points"].to_list()]
     describer = GmldDescriber(args.model, args.device, crop_radius=args.crop_radius or None)
     describer.model.transformer.embedding.lookup_table = args.embedding == "lookup"
+    timed = averaged_over_yaws(describer, args.yaw_average)
     times, keypoints, faults = [], [], []
     with contextlib.nullcontext() if args.default_heap else kept_heap():
-        describer.describe(clouds[0])  # warm-up
+        timed.describe(clouds[0])  # warm-up
         for _ in range(args.repeat):
             for cloud in clouds[1:]:
                 faults0 = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
                 t0 = time.perf_counter()
-                found = describer.describe(cloud)
+                found = timed.describe(cloud)
                 if args.device == "cuda":
                     torch.cuda.synchronize()
                 times.append(time.perf_counter() - t0)
