@@ -1,11 +1,12 @@
 # `gmld train --config pipelines/train-turned-long.yaml`: session 23's run z, which goes on
-# with session 21's run y (pipelines/train-turned.yaml, the shipped file's run) from its step
+# with session 21's run y (pipelines/train-turned.yaml, the session-21 file's run) from its step
 # 1,500 to step 3,000 on the same data and settings. The run directory starts as a copy of
 # run y's:
 #   cp -r runs/cpu-y21 runs/cpu-z23
 # so the trainer resumes from run y's checkpoint (exact resume: as if run y had been
 # configured for 3,000 steps). Its rule (written before its first step): docs/model.md,
-# "Session 23".
+# "Session 23"; it held, and the average of its validated steps 1,750-3,000 is shipped since
+# session 24 (docs/model.md, "Session 24").
 train:
   model:
     voxel: 0.3

@@ -9,9 +9,11 @@
 # schedule (warm-up 20,000 steps): with 0-7 % held-out SVD recall its matches were mostly wrong,
 # and in session 11, from the sessions 7-10 weights, 1,000 steps with it (weight 1.0) validated
 # worse than 1,000 without (docs/model.md).
-# The shipped weights (session 12) are the average of steps 1,250-3,000 of runs/cpu-r06c, which
-# began from the file shipped in sessions 7-10 (step 2,000 of runs/cpu-r06, itself begun from
-# step 250 of runs/cpu-default; both in git history); see docs/model.md.
+# The file shipped in sessions 12-16 was the average of steps 1,250-3,000 of runs/cpu-r06c (this
+# configuration), which began from the file shipped in sessions 7-10 (step 2,000 of
+# runs/cpu-r06, itself begun from step 250 of runs/cpu-default; both in git history). Later
+# files fine-tuned it further (pipelines/train-handheld*.yaml, train-turned*.yaml); the shipped
+# one: docs/model.md.
 train:
   model:
     voxel: 0.3
