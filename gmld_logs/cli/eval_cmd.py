@@ -43,7 +43,7 @@ def evaluate(
         str, typer.Option(help="Descriptors the merge used (gmld or fpfh).")
     ] = "gmld",
 ) -> int:
-    """ATE of the merged map, loop-closure errors, place recognition, registration -> OUT/eval/.
+    """ATE, loop-closure errors, stitching, session pairs, PR, registration -> OUT/eval/.
 
     Example: gmld eval out --truth sim/ground_truth/ground_truth.parquet --baselines
     """
@@ -79,5 +79,29 @@ def print_eval_summary(console: Console, summary: Any, out: Path) -> None:
     for name, value, unit in summary.summary_rows():
         table.add_row(name, _format(value, unit))
     console.print(table)
+    pairs = summary.pair_rows()
+    if pairs:
+        console.print(pair_table(pairs))
     for note in summary.notes:
         console.print(f"note: {note}", markup=False)
+
+
+def _yes_no(flag: bool) -> str:
+    return "yes" if flag else "no"
+
+
+def pair_table(rows: list[tuple[str, bool, bool, bool, float, float]]) -> Table:
+    """Session pairs that overlap in truth or were merged: the verdict and its p95 errors."""
+    table = Table(title="session pairs (overlapping in truth or merged)")
+    for name in ("pair", "overlap", "merged", "correct", "TE p95", "RE p95"):
+        table.add_column(name, justify="left" if name == "pair" else "right")
+    for pair, overlaps, merged, correct, te, re in rows:
+        table.add_row(
+            pair,
+            _yes_no(overlaps),
+            _yes_no(merged),
+            _yes_no(correct),
+            _format(te, "m"),
+            _format(re, "deg"),
+        )
+    return table

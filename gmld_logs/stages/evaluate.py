@@ -22,12 +22,32 @@ suffix names another method or estimate; ``session`` is null for run-wide figure
   ``/without_scan_matching``. Input odometry (``T_odom_sensor`` of ``WORK/keyframes``, each
   session aligned alone): ``ate_rmse_odometry`` per session and ``ate_rmse_odometry_best`` (the
   smallest; its ``session`` names the session).
-* Loop closures (``OUT/loop_closures.parquet``): ground-truth distance between both keyframes;
-  ``loop_closures``, ``loop_closures_evaluated`` (both keyframes with ground truth),
-  ``loop_closures_false`` (distance > 5 m), ``loop_closures_false_ratio``,
-  ``loop_closures_recalled`` (RE < 5 deg and TE < 2 m against the ground-truth ``T_a_b``),
-  ``lc_te_mean``/``_median``/``_max`` and ``lc_re_*`` over all evaluated ones,
-  ``lc_te_mean_true``/``lc_re_mean_true`` over those within 5 m.
+* Loop closures (``OUT/loop_closures.parquet``): ground-truth distance between both keyframes
+  and the error of ``T_a_b`` against the ground truth's. Only the rows the back end used count
+  (``status = "used"``; every row when the table has no ``status``): ``loop_closures``,
+  ``loop_closures_evaluated`` (both keyframes with ground truth), ``loop_closures_false``
+  (distance > 5 m), ``loop_closures_false_ratio``, ``loop_closures_wrong`` (TE > 1 m or RE >
+  2 deg, or false), ``loop_closures_wrong_ratio`` (of the evaluated), ``loop_closures_recalled``
+  (RE < 5 deg and TE < 2 m), ``lc_te_mean``/``_median``/``_max`` and ``lc_re_*`` over all
+  evaluated ones, ``lc_te_mean_true``/``lc_re_mean_true`` over those within 5 m. Rows the back
+  end rejected: ``loop_closures_rejected``, and ``loop_closures_wrong_rejected`` the wrong ones
+  among them.
+* Stitching and session pairs (:mod:`gmld_logs.eval.stitching`): keyframe pairs of different
+  sessions are each keyframe with its nearest keyframe of every other session (ground-truth
+  positions); they *overlap* when < 5 m apart. A session pair is *merged* when both sessions
+  are connected, and merged *correctly* when its errors (of the merged ``T_map_a⁻¹ T_map_b``
+  against the truth's) have a 95th percentile within 1 m and 2 deg: at its overlapping pairs,
+  or, for two sessions that do not overlap in truth, at all their nearest pairs (their
+  placement). Run-wide: ``stitching_pairs``, ``stitching_te_median``, ``stitching_te_p95`` (m),
+  ``stitching_re_median``, ``stitching_re_p95`` (deg) over the overlapping pairs of every merged
+  session pair; ``session_pairs``, ``session_pairs_overlapping`` (in truth),
+  ``session_pairs_merged``, ``session_pairs_merged_wrongly`` (merged, not correctly) and
+  ``sessions_linked_without_overlap`` (sessions that overlap no other in truth yet share the
+  merged map with another session). Per session pair, ``session`` ``"a+b"`` (names sorted):
+  ``pair_overlaps_in_truth``, ``pair_merged``, ``pair_merged_correctly`` (unit ``bool``, 1 or
+  0), ``stitching_*`` when it overlaps and is merged, ``placement_*`` (the same five figures)
+  when it is merged without overlap. Per session: ``session_overlaps_in_truth`` and
+  ``session_linked`` (connected, and another session is too).
 * Place recognition across sessions: every keyframe with ground truth is a query against the
   keyframes of the other sessions; its top-1 is the pair with the smallest inter-scan distance
   among the pairs the candidates stage *retrieved* (``WORK/candidates/*-<method>.parquet``), i.e.
@@ -68,10 +88,19 @@ from numpy.typing import NDArray
 from gmld_logs.errors import ConfigError, GmldError, SchemaError, StageError
 from gmld_logs.eval.place_recognition import POSITIVE_RADIUS_M, PrResult, evaluate_cross_session
 from gmld_logs.eval.registration import (
+    RE_THRESHOLD_DEG,
+    TE_THRESHOLD_M,
     evaluate_registration,
     pairs_within,
     registration_errors,
     relative_ground_truth,
+)
+from gmld_logs.eval.stitching import (
+    POSE_RE_TOLERANCE_DEG,
+    POSE_TE_TOLERANCE_M,
+    PoseErrors,
+    StitchingResult,
+    evaluate_stitching,
 )
 from gmld_logs.eval.trajectory import (
     DegenerateAlignmentError,
@@ -113,7 +142,17 @@ SUMMARY_METRICS = (
     "reg_re_mean",
     "loop_closures",
     "loop_closures_false",
+    "loop_closures_wrong",
+    "loop_closures_wrong_rejected",
     "lc_te_mean",
+    "stitching_te_median",
+    "stitching_te_p95",
+    "stitching_re_median",
+    "stitching_re_p95",
+    "session_pairs_overlapping",
+    "session_pairs_merged",
+    "session_pairs_merged_wrongly",
+    "sessions_linked_without_overlap",
 )
 
 
@@ -140,6 +179,33 @@ class EvalSummary:
             for _, name, sess, value, unit in self.metrics.rows
             if sess is None and name.split("/")[0] in SUMMARY_METRICS
         ]
+
+    def pair_rows(self) -> list[tuple[str, bool, bool, bool, float, float]]:
+        """``(pair, overlaps in truth, merged, merged correctly, TE p95, RE p95)`` of every
+        session pair that overlaps in truth or was merged; the p95s are the stitching error's,
+        or the placement error's for a pair without overlap (NaN when not merged)."""
+        of: dict[tuple[str, str], float] = {
+            (name, sess): value for _, name, sess, value, _ in self.metrics.rows if sess
+        }
+        rows = []
+        for (name, pair), overlaps in of.items():
+            if name != "pair_overlaps_in_truth":
+                continue
+            merged = of[("pair_merged", pair)]
+            if not (overlaps or merged):
+                continue
+            kind = "stitching" if overlaps else "placement"
+            rows.append(
+                (
+                    pair,
+                    bool(overlaps),
+                    bool(merged),
+                    bool(of[("pair_merged_correctly", pair)]),
+                    of.get((f"{kind}_te_p95", pair), np.nan),
+                    of.get((f"{kind}_re_p95", pair), np.nan),
+                )
+            )
+        return rows
 
 
 # --------------------------------------------------------------------------- ground truth
@@ -446,33 +512,115 @@ def evaluate_trajectories(
 
 
 # --------------------------------------------------------------------------- loop closures
+@dataclass(frozen=True)
+class LoopClosures:
+    """Rows of ``loop_closures``; ``used``: the back end kept the row (all when no ``status``)."""
+
+    sessions_a: NDArray[np.str_]
+    keyframes_a: I64
+    sessions_b: NDArray[np.str_]
+    keyframes_b: I64
+    T_a_b: F64
+    used: NDArray[np.bool_]
+
+    def __len__(self) -> int:
+        return len(self.keyframes_a)
+
+    def keyframe_pairs(self, rows: NDArray[np.bool_]) -> list[tuple[str, int, str, int]]:
+        """``(session_a, keyframe_a, session_b, keyframe_b)`` of the chosen rows."""
+        return list(
+            zip(
+                self.sessions_a[rows].tolist(),
+                self.keyframes_a[rows].tolist(),
+                self.sessions_b[rows].tolist(),
+                self.keyframes_b[rows].tolist(),
+                strict=True,
+            )
+        )
+
+
+def read_loop_closures(path: Path) -> LoopClosures:
+    """The columns eval needs; a ``status`` column (``'used'`` or a rejection reason) if any.
+
+    Read by column, so a table with or without the back end's ``weight`` / ``status`` reads.
+    """
+    try:
+        names = set(pq.read_schema(path).names)
+    except (OSError, pa.ArrowInvalid) as err:
+        raise SchemaError(f"{path}: cannot read Parquet ({err}); re-run `gmld merge`") from err
+    columns = ["session_a", "keyframe_a", "session_b", "keyframe_b", "T_a_b"]
+    missing = [c for c in columns if c not in names]
+    if missing:
+        raise SchemaError(f"{path}: no column {', '.join(missing)}; re-run `gmld merge`")
+    has_status = "status" in names
+    table = _read_columns(path, columns + (["status"] if has_status else []))
+
+    def labels(name: str) -> NDArray[np.str_]:
+        return np.asarray(table[name].to_numpy(zero_copy_only=False)).astype(str)
+
+    used = (
+        np.asarray(pc.fill_null(pc.equal(table["status"], "used"), False).to_numpy(), bool)
+        if has_status
+        else np.ones(table.num_rows, bool)
+    )
+    return LoopClosures(
+        labels("session_a"),
+        np.asarray(table["keyframe_a"].to_numpy(), np.int64),
+        labels("session_b"),
+        np.asarray(table["keyframe_b"].to_numpy(), np.int64),
+        matrices_from_column(table["T_a_b"]),
+        used,
+    )
+
+
+def wrong_loop_closures(re_deg: F64, te_m: F64, gt_distance_m: F64) -> NDArray[np.bool_]:
+    """Off the truth by more than 1 m or 2 deg, or keyframes farther apart than 5 m."""
+    return np.asarray(
+        (te_m > POSE_TE_TOLERANCE_M)
+        | (re_deg > POSE_RE_TOLERANCE_DEG)
+        | (gt_distance_m > FALSE_LOOP_CLOSURE_M),
+        bool,
+    )
+
+
 def evaluate_loop_closures(
     metrics: Metrics, path: Path, truth: KeyframeTruth, notes: list[str]
 ) -> list[tuple[str, int, str, int]]:
-    """Ground-truth distance and error of every accepted loop closure; returns their keyframes."""
+    """Ground-truth distance and error of every used loop closure; returns their keyframes.
+
+    ``loop_closures_wrong_rejected`` counts the wrong ones among the rows the back end rejected.
+    """
     if not path.is_file():
         notes.append(f"{path}: absent, loop closures not evaluated")
         return []
-    table = read_table("loop_closures", path)
-    sa = np.asarray(table["session_a"].to_numpy(zero_copy_only=False)).astype(str)
-    sb = np.asarray(table["session_b"].to_numpy(zero_copy_only=False)).astype(str)
-    ka = np.asarray(table["keyframe_a"].to_numpy(), np.int64)
-    kb = np.asarray(table["keyframe_b"].to_numpy(), np.int64)
-    T_est = matrices_from_column(table["T_a_b"])
-    ia, ib = truth.index(sa, ka), truth.index(sb, kb)
-    ok = (ia >= 0) & (ib >= 0)
-    metrics.add(STAGE, "loop_closures", len(sa), "count")
+    lcs = read_loop_closures(path)
+    ia, ib = (
+        truth.index(lcs.sessions_a, lcs.keyframes_a),
+        truth.index(lcs.sessions_b, lcs.keyframes_b),
+    )
+    with_truth = (ia >= 0) & (ib >= 0)
+    Ta, Tb = truth.T_world_sensor[ia[with_truth]], truth.T_world_sensor[ib[with_truth]]
+    re_all, te_all = registration_errors(lcs.T_a_b[with_truth], relative_ground_truth(Ta, Tb))
+    gt_all = np.linalg.norm(Ta[:, :3, 3] - Tb[:, :3, 3], axis=1)
+    wrong_all = wrong_loop_closures(re_all, te_all, gt_all)
+    used_all = lcs.used[with_truth]
+    ok = with_truth[lcs.used]
+    n_used = int(lcs.used.sum())
+    metrics.add(STAGE, "loop_closures", n_used, "count")
     metrics.add(STAGE, "loop_closures_evaluated", int(ok.sum()), "count")
-    Ta, Tb = truth.T_world_sensor[ia[ok]], truth.T_world_sensor[ib[ok]]
-    gt_dist = np.linalg.norm(Ta[:, :3, 3] - Tb[:, :3, 3], axis=1)
+    re, te, gt_dist = re_all[used_all], te_all[used_all], gt_all[used_all]
     false = gt_dist > FALSE_LOOP_CLOSURE_M
-    metrics.add(STAGE, "loop_closures_false", int(false.sum()), "count")
     n = int(ok.sum())
+    metrics.add(STAGE, "loop_closures_false", int(false.sum()), "count")
     metrics.add(STAGE, "loop_closures_false_ratio", false.sum() / n if n else np.nan, "ratio")
+    n_wrong = int(wrong_all[used_all].sum())
+    metrics.add(STAGE, "loop_closures_wrong", n_wrong, "count")
+    metrics.add(STAGE, "loop_closures_wrong_ratio", n_wrong / n if n else np.nan, "ratio")
+    metrics.add(STAGE, "loop_closures_rejected", int((~lcs.used).sum()), "count")
+    metrics.add(STAGE, "loop_closures_wrong_rejected", int((wrong_all & ~used_all).sum()), "count")
     if n:
-        re, te = registration_errors(T_est[ok], relative_ground_truth(Ta, Tb))
-        rec = evaluate_registration(T_est[ok], relative_ground_truth(Ta, Tb))
-        metrics.add(STAGE, "loop_closures_recalled", rec.recalled, "count")
+        recalled = (re < RE_THRESHOLD_DEG) & (te < TE_THRESHOLD_M)
+        metrics.add(STAGE, "loop_closures_recalled", int(recalled.sum()), "count")
         metrics.add(STAGE, "lc_gt_distance_max", float(gt_dist.max()), "m")
         for name, v, unit in (("te", te, "m"), ("re", re, "deg")):
             metrics.add(STAGE, f"lc_{name}_mean", float(np.mean(v)), unit)
@@ -485,9 +633,72 @@ def evaluate_loop_closures(
                 float(np.mean(true_v)) if len(true_v) else np.nan,
                 unit,
             )
-    if n < len(sa):
-        notes.append(f"{len(sa) - n} loop closures have a keyframe without ground truth")
-    return list(zip(sa.tolist(), ka.tolist(), sb.tolist(), kb.tolist(), strict=True))
+    if n < n_used:
+        notes.append(f"{n_used - n} loop closures have a keyframe without ground truth")
+    return lcs.keyframe_pairs(lcs.used)
+
+
+# --------------------------------------------------------------------------- session pairs
+def merged_poses_of(merged: MergedPoses, truth: KeyframeTruth) -> F64:
+    """``T_map_sensor`` of every keyframe of ``truth`` (all come from ``merged``)."""
+    truth_row = truth.index(merged.sessions, merged.keyframes)
+    out = np.full((len(truth), 4, 4), np.nan)
+    out[truth_row[truth_row >= 0]] = merged.T_map_sensor[truth_row >= 0]
+    return out
+
+
+def connected_sessions(merged: MergedPoses) -> dict[str, bool]:
+    """Per session of the merge: connected (in the merged map)."""
+    return {s: bool(merged.connected[merged.sessions == s].all()) for s in merged.names()}
+
+
+def _add_pose_errors(
+    metrics: Metrics, prefix: str, errors: PoseErrors, session: str | None
+) -> None:
+    metrics.add(STAGE, f"{prefix}_pairs", errors.pairs, "count", session)
+    metrics.add(STAGE, f"{prefix}_te_median", errors.te_median_m, "m", session)
+    metrics.add(STAGE, f"{prefix}_te_p95", errors.te_p95_m, "m", session)
+    metrics.add(STAGE, f"{prefix}_re_median", errors.re_median_deg, "deg", session)
+    metrics.add(STAGE, f"{prefix}_re_p95", errors.re_p95_deg, "deg", session)
+
+
+def evaluate_session_pairs(
+    metrics: Metrics, merged: MergedPoses, truth: KeyframeTruth, notes: list[str]
+) -> StitchingResult:
+    """Stitching error and, per session pair, overlap in truth against merged (correctly)."""
+    result = evaluate_stitching(
+        truth.sessions,
+        truth.T_world_sensor,
+        merged_poses_of(merged, truth),
+        connected_sessions(merged),
+    )
+    _add_pose_errors(metrics, "stitching", result.stitching, None)
+    pairs = result.pairs
+    metrics.add(STAGE, "session_pairs", len(pairs), "count")
+    metrics.add(
+        STAGE, "session_pairs_overlapping", sum(p.overlaps_in_truth for p in pairs), "count"
+    )
+    metrics.add(STAGE, "session_pairs_merged", sum(p.merged for p in pairs), "count")
+    wrongly = [p.label for p in pairs if p.merged and not p.merged_correctly]
+    metrics.add(STAGE, "session_pairs_merged_wrongly", len(wrongly), "count")
+    lonely = result.linked_without_overlap
+    metrics.add(STAGE, "sessions_linked_without_overlap", len(lonely), "count")
+    for p in pairs:
+        metrics.add(STAGE, "pair_overlaps_in_truth", p.overlaps_in_truth, "bool", p.label)
+        metrics.add(STAGE, "pair_merged", p.merged, "bool", p.label)
+        metrics.add(STAGE, "pair_merged_correctly", p.merged_correctly, "bool", p.label)
+        if p.stitching is not None:
+            _add_pose_errors(metrics, "stitching", p.stitching, p.label)
+        if p.placement is not None:
+            _add_pose_errors(metrics, "placement", p.placement, p.label)
+    for s, overlaps in result.overlapping.items():
+        metrics.add(STAGE, "session_overlaps_in_truth", overlaps, "bool", s)
+        metrics.add(STAGE, "session_linked", result.linked[s], "bool", s)
+    if wrongly:
+        notes.append(f"session pairs merged wrongly: {', '.join(wrongly)}")
+    if lonely:
+        notes.append(f"linked to the map without any overlap in truth: {', '.join(lonely)}")
+    return result
 
 
 # --------------------------------------------------------------------------- place recognition
@@ -879,6 +1090,7 @@ def evaluate(
     metrics.add(STAGE, "keyframes_with_truth", len(kf_truth), "count")
     ate_result, odometry = evaluate_trajectories(metrics, merged, truth, work, notes)
     closures = evaluate_loop_closures(metrics, out / "loop_closures.parquet", kf_truth, notes)
+    evaluate_session_pairs(metrics, merged, kf_truth, notes)
     curves: dict[str, PrResult] = {}
     if work.is_dir():
         curves = evaluate_place_recognition(

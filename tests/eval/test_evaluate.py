@@ -244,8 +244,8 @@ def build_scene(root: Path) -> Scene:
     lcs.append((5, 5, se3.inverse(Wa[5]) @ Wb[5] @ pose((0.0, 0.3, 0.0), 0.0)))
     lcs.append((0, 9, np.eye(4)))
     m = len(lcs)
-    write_table(
-        "loop_closures",
+    # plain Parquet without the back end's weight / status columns: eval reads it by column
+    pq.write_table(
         pa.table(
             {
                 "session_a": ["session_a"] * m,
@@ -370,11 +370,23 @@ def test_loop_closures(scene: Scene, result: EvalSummary) -> None:
     assert result.value("loop_closures_evaluated") == 3
     assert result.value("loop_closures_false") == 1
     assert result.value("loop_closures_recalled") == 2
+    assert result.value("loop_closures_wrong") == 1  # the false one; 0.3 m off is within 1 m
+    assert result.value("loop_closures_wrong_ratio") == pytest.approx(1 / 3)
     assert result.value("lc_te_mean_true") == pytest.approx(0.15, abs=1e-9)
     assert result.value("lc_re_mean_true") == pytest.approx(0.0, abs=1e-4)
     # identity estimate of the false one: its TE is the whole ground-truth offset
     assert result.value("lc_te_max") == pytest.approx(false_distance, abs=1e-9)
     assert result.value("lc_gt_distance_max") == pytest.approx(false_distance, abs=1e-9)
+
+
+def test_stitching(result: EvalSummary) -> None:
+    # merged = truth moved by one rigid transform: a and b stitched exactly; c far and unconnected
+    assert result.value("stitching_pairs", "session_a+session_b") == N_AB  # a_k with b_k
+    assert result.value("stitching_te_p95") == pytest.approx(0.0, abs=1e-9)
+    assert result.value("pair_merged_correctly", "session_a+session_b") == 1
+    assert result.value("pair_merged", "session_a+session_c") == 0
+    assert result.value("session_pairs_merged") == 1
+    assert result.value("sessions_linked_without_overlap") == 0
 
 
 def test_place_recognition_prefiltered(scene: Scene, result: EvalSummary) -> None:
