@@ -65,11 +65,25 @@ merge:
     pcm_floor_r_deg: 0.5  # Std of every loop closure (deg).
     pcm_use_gicp_covariance: true  # Add each loop closure's inverse GICP information to its floor.
     pcm_quantile: 0.99  # Chi-square quantile (6 dof).
-    pcm_min_clique: 1  # Accept nothing from a pair whose consistent set is smaller.
+    pcm_min_clique: 1  # Consistent sets smaller than this are no placement of a pair.
+    pcm_hypotheses: 3  # Consistent sets kept per session pair, largest first: the placements the cross-session check (section consistency) chooses among.
+  consistency:
+    enabled: true  # Check loop closures across sessions (else every pair's largest consistent set is accepted as it is).
+    hypotheses: 3  # Consistent sets (placements) kept per session pair.
+    min_support: 2  # Loop closures a placement needs to be chosen.
+    ambiguity_ratio: 2.0  # A session is placed only when the loop closures that place it exceed those of its best competing placement this many times; else it is left unmerged as ambiguous.
+    representatives: 4  # Loop closures of each placement tried in a cycle test.
+    quantile: 0.99  # Chi-square quantile of cycle tests.
+    max_search_steps: 20000  # Branch-and-bound steps of the joint selection.
   optimize:
     reference_session: null  # Session whose odometry frame becomes the map frame; null = the session in most loop closures (ties and no loop closures: the first session given).
     prior_sigma: 0.0001  # Sigma (m and rad) of the prior on the reference's first keyframe.
-    loop_kernel: huber  # Robust kernel on loop-closure factors.
+    robust: gnc  # gnc: graduated non-convexity with a truncated least squares loss on the loop closures (odometry and the prior known inliers); loop closures it weighs below min_weight are rejected (status back_end) and the graph is solved again without them. none: every loop closure is used.
+    gnc_probability: 0.99  # A loop closure is an inlier while its whitened error is below the chi-square quantile of this probability (6 dof).
+    min_weight: 0.5  # Loop closures the robust optimisation weighs below this are rejected.
+    bend_t: 0.5  # Flag a session whose relative motion between two consecutive keyframes the merge changed by more than this (m).
+    bend_r_deg: 2.0  # The same for the rotation (deg).
+    loop_kernel: huber  # Robust kernel on loop-closure factors in the final solves.
     loop_kernel_width: 3.0  # Kernel width in whitened units (sigmas).
     scan_matching: true  # Add GICP scan-matching cost factors.
     scan_rounds: 2  # Overlap search + optimisation rounds with scan-matching factors.

@@ -3,7 +3,7 @@
 # Types: string, bool, int32, int64, float32, float64, list<T>, T[n] (fixed-size list).
 # Transforms are row-major 4x4 (16 values), named T_target_source. 6x6 information matrices are
 # row-major (36 values) in the tangent order [tx, ty, tz, rx, ry, rz] (rotation vector; ROS order).
-version: 4
+version: 5
 tables:
   sessions:
     description: One row per ingested log (a mapping session) and what reading it found.
@@ -112,8 +112,9 @@ tables:
       - {name: gicp_error, type: float64, doc: GICP error per inlier at the solution.}
       - {name: inlier_ratio, type: float64, doc: Share of source points with a GICP correspondence.}
       - {name: information, type: "float64[36]", doc: 6x6 information of T_a_b from the GICP Hessian.}
+      - {name: hypothesis, type: int32, doc: "Consistent set of the session pair the row belongs to: 0 the pair's largest (PCM max clique), 1 the largest of the rest, ...; -1 none (failed a check, or in no set)."}
       - {name: accepted, type: bool, doc: A verified loop closure.}
-      - {name: reason, type: string, doc: "accepted, or why not: svd, gicp_failed, distance (registered keyframes farther apart than max_distance), inlier_ratio, gicp_error, consistency."}
+      - {name: reason, type: string, doc: "accepted, or why not: svd, gicp_failed, distance (registered keyframes farther apart than max_distance), inlier_ratio, gicp_error, consistency (not in the pair's chosen consistent set), support (its set has fewer than consistency.min_support loop closures), cross_session (its set disagrees with loop closures of other session pairs), ambiguous (a session it involves has competing placements and is left unmerged), back_end (down-weighted by the robust optimisation)."}
   loop_closures:
     description: Verified inter-session loop closures (an output of `gmld merge`).
     columns:
@@ -128,6 +129,30 @@ tables:
       - {name: inter_scan_distance, type: float32, doc: Descriptor score.}
       - {name: inlier_ratio, type: float64, doc: GICP inlier ratio.}
       - {name: gicp_error, type: float64, doc: GICP error per inlier.}
+      - {name: weight, type: float64, doc: "Weight the robust optimisation gave it (1 inlier, 0 outlier; 1 when optimize.robust is none)."}
+      - {name: status, type: string, doc: "used (a factor of the merged map), or back_end (rejected by the robust optimisation, weight below optimize.min_weight: not in the map)."}
+  placements:
+    description: "Every placement of one session in another that the loop closures of a session pair support, and whether the merge chose it (an output of `gmld merge`)."
+    columns:
+      - {name: session_a, type: string, doc: First session.}
+      - {name: session_b, type: string, doc: Second session.}
+      - {name: hypothesis, type: int32, doc: "Rank of the pair's consistent set (verification.hypothesis)."}
+      - {name: support, type: int32, doc: Loop closures in the set.}
+      - {name: chosen, type: bool, doc: The merge uses these loop closures.}
+      - {name: fate, type: string, doc: "chosen, or why not: consistency, support, cross_session, ambiguous (as verification.reason)."}
+      - {name: T_odom_a_odom_b, type: "float64[16]", doc: "Where the set puts session b's odometry frame in session a's (the medoid of its loop closures)."}
+  session_summary:
+    description: "One row per session: how the merge placed it and how far the merged map changed its odometry (an output of `gmld merge`)."
+    columns:
+      - {name: session, type: string, doc: Session id.}
+      - {name: keyframes, type: int32, doc: Keyframes of the session.}
+      - {name: state, type: string, doc: "reference (its odometry frame is the map frame), placed, ambiguous (competing placements with strong support: left in its own frame), alone (no loop closure places it), or rejected (the robust optimisation rejected the loop closures that placed it)."}
+      - {name: connected, type: bool, doc: In the merged map.}
+      - {name: support, type: int32, doc: Loop closures that place it where the merge put it.}
+      - {name: competitor, type: int32, doc: Loop closures of its strongest competing placement (0 none).}
+      - {name: bend_t_max, type: float64, doc: "Largest change of the relative motion between consecutive keyframes, merged map against the input odometry: translation (m)."}
+      - {name: bend_r_max, type: float64, doc: Its rotation counterpart (deg).}
+      - {name: bent, type: bool, doc: "bend_t_max or bend_r_max above optimize.bend_t / bend_r_deg: the merge bent this session's odometry."}
   merged_poses:
     description: One row per keyframe of every session, in the merged map frame (an output of `gmld merge`).
     columns:

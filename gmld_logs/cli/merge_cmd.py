@@ -76,6 +76,13 @@ def merge(
     return 0
 
 
+_WHY_UNCONNECTED = {
+    "ambiguous": "ambiguous: competing placements, see placements.parquet",
+    "alone": "no loop closure",
+    "rejected": "its loop closures were rejected by the robust optimisation",
+}
+
+
 def print_merge_summary(console: Console, summary: Any, out: Path) -> None:
     """Sessions and whether they are connected, loop-closure fates, time per stage."""
     table = Table(box=box.SIMPLE, title=f"gmld merge -> {out}")
@@ -85,8 +92,15 @@ def print_merge_summary(console: Console, summary: Any, out: Path) -> None:
     for s in summary.sessions:
         ref = " (reference)" if s == summary.reference else ""
         state = "yes" + ref if s in summary.connected else "NO: left in its own frame"
+        why = _WHY_UNCONNECTED.get(summary.states.get(s, ""))
+        if why and s not in summary.connected:
+            state += f" ({why})"
+        if s in summary.bent:
+            state += "; its odometry was BENT (see session_summary.parquet)"
         table.add_row(s, str(summary.keyframes[s]), state)
     console.print(table)
+    for note in summary.notes:
+        console.print(f"note: {note}")
     reasons = ", ".join(f"{k} {v}" for k, v in summary.reasons.items() if v and k != "accepted")
     guesses = ", ".join(f"from {k} {v}" for k, v in summary.accepted_by.items() if v)
     console.print(

@@ -353,3 +353,47 @@ def pcm_adjacency(d2: F64, quantile: float = 0.99) -> BoolArray:
     adj = np.asarray(d2) < pcm_threshold(quantile)
     np.fill_diagonal(adj, False)
     return adj
+
+
+# --------------------------------------------------------------------------- cycles
+def chain_covariance(factors: F64, covariances: F64) -> F64:
+    """First-order covariance ``(c, 6, 6)`` of the products ``X_1 ... X_n`` of ``(c, n, 4, 4)``.
+
+    Each factor is perturbed on the right, ``X_i exp(d_i)`` with ``cov(d_i) = covariances[:, i]``
+    (``[t, r]`` order); the product's perturbation is ``sum_i Ad((X_{i+1} ... X_n)^-1) d_i``.
+    """
+    c, n = factors.shape[:2]
+    total = np.zeros((c, 6, 6))
+    tail = np.tile(np.eye(4), (c, 1, 1))  # X_{i+1} ... X_n
+    for i in range(n - 1, -1, -1):
+        J = adjoint(se3.inverse(tail))
+        total += _sandwich(J, covariances[:, i])
+        tail = factors[:, i] @ tail
+    return total
+
+
+def cycle_mahalanobis(factors: F64, covariances: F64) -> F64:
+    """Squared Mahalanobis norm ``(c,)`` of ``Log(X_1 ... X_n)`` for each of ``c`` cycles.
+
+    ``factors`` ``(c, n, 4, 4)`` are the transforms met walking around a cycle (identity when
+    consistent), ``covariances`` ``(c, n, 6, 6)`` theirs, ``[t, r]`` order.
+    """
+    E = factors[:, 0]
+    for i in range(1, factors.shape[1]):
+        E = E @ factors[:, i]
+    xi = _tangent(E)
+    S = chain_covariance(factors, covariances)
+    return np.asarray(np.einsum("ni,ni->n", xi, np.linalg.solve(S, xi[..., None])[..., 0]))
+
+
+def odometry_covariance(path_m: F64, noise: PcmNoise) -> F64:
+    """``(c, 6, 6)`` covariance of odometry segments ``path_m`` metres long (PCM's model)."""
+    unit = np.array([noise.sigma_t**2] * 3 + [noise.sigma_r**2] * 3)
+    return np.asarray(
+        unit[None, :, None] * np.eye(6)[None] * (np.asarray(path_m) ** 2)[:, None, None]
+    )
+
+
+def inverse_covariance(T: F64, cov: F64) -> F64:
+    """Covariance of ``T^-1`` for ``T exp(d)``, ``cov(d) = cov``: ``Ad(T) cov Ad(T)^T``."""
+    return _sandwich(adjoint(T), cov)

@@ -4,7 +4,8 @@ Files (all appear together or not at all, see :func:`write_merged_outputs`)::
 
     OUT/merged.mcap            ROS 2 MCAP (topics below)
     OUT/merged_poses.parquet   table ``merged_poses``: T_map_sensor of every keyframe
-    OUT/loop_closures.parquet  table ``loop_closures`` as given
+    OUT/loop_closures.parquet  table ``loop_closures`` as given (the graph, the markers and the
+                               report use the rows whose ``status`` is ``used``)
     OUT/merged.g2o             the merged pose graph (vertex id = session index * 1e6 + keyframe)
     OUT/tum/<session>.tum      per session ``t x y z qx qy qz qw`` of T_map_sensor
     OUT/report.png             top view of the map, trajectories and loop closures
@@ -43,6 +44,7 @@ from typing import Any
 
 import numpy as np
 import pyarrow as pa
+import pyarrow.compute as pc
 from numpy.typing import NDArray
 
 from gmld_logs.errors import LogReadError, OutputError, SchemaError, StageError
@@ -664,7 +666,8 @@ def write_merged_outputs(
     """
     out = Path(out)
     _check_sessions(sessions)
-    loop_closures = _check_loop_closures(sessions, loop_closures)
+    everything = _check_loop_closures(sessions, loop_closures)
+    loop_closures = everything.filter(pc.equal(everything["status"], "used"))  # in the map
     graph = merged_graph(sessions, loop_closures, edges)  # checks the edges before any work
     names = output_names(sessions)
     if not overwrite:
@@ -695,7 +698,7 @@ def write_merged_outputs(
             with_inputs=with_inputs,
         )
         write_table("merged_poses", merged_poses_table(sessions), stage / POSES_NAME)
-        write_table("loop_closures", loop_closures, stage / LOOPS_NAME)
+        write_table("loop_closures", everything, stage / LOOPS_NAME)
         for s in sessions:
             write_tum(
                 Trajectory(s.stamps_ns, s.T_map_sensor, s.name), stage / TUM_DIR / f"{s.name}.tum"

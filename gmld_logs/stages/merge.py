@@ -8,7 +8,8 @@ what involves it. The outputs go to ``OUT`` (see :mod:`gmld_logs.stages.export`)
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterator, Sequence
+from collections import Counter
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from pathlib import Path
@@ -30,11 +31,27 @@ from gmld_logs.stages.ingest_cache import is_ingested, record_ingested
 from gmld_logs.stages.merge_config import MergeConfig
 from gmld_logs.stages.metrics import Metrics
 from gmld_logs.stages.optimize import OptimizeResult, optimize
-from gmld_logs.stages.verify import VerifySummary, run_verify, verification_path
+from gmld_logs.stages.session_consistency import (
+    SessionCheck,
+    SessionOdometry,
+    check_sessions,
+    loop_closure_covariance,
+    with_fates,
+)
+from gmld_logs.stages.verify import REASONS, VerifySummary, run_verify, verification_path
 from gmld_logs.stages.yaw_search import describe_session_turned
-from gmld_logs.tables import atomic_path, matrices_from_column, points_of, read_table
+from gmld_logs.tables import (
+    atomic_path,
+    check_table,
+    matrices_from_column,
+    points_of,
+    read_table,
+    table_schema,
+    write_table,
+)
 
 F64 = NDArray[np.float64]
+Pair = tuple[str, str]
 # progress(stage, done, total): a stage's own bar; total None while unknown
 Progress = Callable[[str, int, int | None], None]
 
@@ -56,6 +73,9 @@ class MergeSummary:
     reused: dict[str, list[str]] = field(default_factory=dict)
     outputs: dict[str, Path] = field(default_factory=dict)
     accepted_by: dict[str, int] = field(default_factory=dict)  # loop closures by initial guess
+    states: dict[str, str] = field(default_factory=dict)  # session -> session_summary.state
+    bent: list[str] = field(default_factory=list)  # sessions whose odometry the merge bent
+    notes: list[str] = field(default_factory=list)
 
 
 def _turned_stage(
@@ -94,36 +114,56 @@ def _session_names(logs: Sequence[Path]) -> list[str]:
     return names
 
 
+def verification_tables(work: Path, sessions: Sequence[str], method: str) -> dict[Pair, pa.Table]:
+    """Every session pair's verification table, as the verify stage wrote it."""
+    names = sorted(sessions)
+    return {
+        (a, b): read_table("verification", verification_path(work, a, b, method))
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+    }
+
+
+def session_odometry(work: Path, sessions: Sequence[str]) -> dict[str, SessionOdometry]:
+    """Keyframe poses and distance travelled of every session (sorted by keyframe)."""
+    out = {}
+    for s in sessions:
+        t = pq.read_table(
+            work / "keyframes" / f"{s}.parquet", columns=["keyframe", "T_odom_sensor"]
+        )
+        order = np.argsort(t["keyframe"].to_numpy(), kind="stable")
+        T = matrices_from_column(t["T_odom_sensor"], 4)[order]
+        steps = np.linalg.norm(np.diff(T[:, :3, 3], axis=0), axis=1)
+        out[s] = SessionOdometry(T, np.concatenate([[0.0], np.cumsum(steps)]))
+    return out
+
+
+def _sorted_keyframes(work: Path, session: str) -> NDArray[np.int64]:
+    t = pq.read_table(work / "keyframes" / f"{session}.parquet", columns=["keyframe"])
+    return np.sort(np.asarray(t["keyframe"].to_numpy(), np.int64))
+
+
 def loop_closure_table(
-    work: Path, sessions: Sequence[str], method: str, cfg: MergeConfig
+    work: Path, sessions: Sequence[str], tables: Mapping[Pair, pa.Table], cfg: MergeConfig
 ) -> pa.Table:
     """Accepted rows of every pair's verification, as a ``loop_closures`` table with stamps.
 
     The GICP Hessian treats every point as an independent measurement and is far too confident;
     the information used is ``(H^-1 + diag(floor^2))^-1`` with the verify stage's PCM floors
     (``pcm_floor_t`` metres, ``pcm_floor_r_deg`` degrees) as the loop closure's smallest sigma.
+    Every row starts as ``used`` with weight 1; the optimize stage says which it rejected.
     """
     stamps = {s: _stamps(work, s) for s in sessions}
-    rows: list[pa.Table] = []
-    names = sorted(sessions)
-    for i, a in enumerate(names):
-        for b in names[i + 1 :]:
-            path = verification_path(work, a, b, method)
-            table = read_table("verification", path)
-            rows.append(table.filter(pc.equal(table["accepted"], True)))
+    rows = [t.filter(pc.equal(t["accepted"], True)) for _, t in sorted(tables.items())]
     table = pa.concat_tables(rows) if rows else None
     if table is None or table.num_rows == 0:
         return pa.Table.from_pylist([], schema=_lc_schema())
-    floor = np.concatenate(
-        [
-            np.full(3, cfg.verify.pcm_floor_t**2),
-            np.full(3, np.deg2rad(cfg.verify.pcm_floor_r_deg) ** 2),
-        ]
-    )
     info = matrices_from_column(table["information"], 6)
-    cov = np.linalg.inv(info + 1e-9 * np.eye(6)) + np.diag(floor)
-    info = np.linalg.inv(cov)
-    info = 0.5 * (info + info.transpose(0, 2, 1))
+    cov = loop_closure_covariance(
+        info, cfg.verify.pcm_floor_t, float(np.deg2rad(cfg.verify.pcm_floor_r_deg))
+    )
+    inv = np.linalg.inv(cov)
+    info = np.asarray(0.5 * (inv + inv.transpose(0, 2, 1)), np.float64)
     ka = table["keyframe_a"].to_numpy()
     kb = table["keyframe_b"].to_numpy()
     sa = table["session_a"].to_pylist()
@@ -140,13 +180,82 @@ def loop_closure_table(
         "inter_scan_distance": table["inter_scan_distance"],
         "inlier_ratio": table["inlier_ratio"],
         "gicp_error": table["gicp_error"],
+        "weight": np.ones(table.num_rows),
+        "status": ["used"] * table.num_rows,
     }
     return pa.table(out).cast(_lc_schema())
 
 
-def _lc_schema() -> pa.Schema:
-    from gmld_logs.tables import table_schema
+def with_back_end(loop_closures: pa.Table, result: OptimizeResult) -> pa.Table:
+    """The loop closures with the weight and status the optimize stage gave them."""
+    weight = pa.array(np.asarray(result.loop_weights, np.float64))
+    status = pa.array(result.loop_status, pa.string())
+    table = loop_closures.set_column(
+        loop_closures.schema.get_field_index("weight"), "weight", weight
+    )
+    return table.set_column(table.schema.get_field_index("status"), "status", status)
 
+
+def rejected_by_back_end(
+    tables: Mapping[Pair, pa.Table], loop_closures: pa.Table
+) -> dict[Pair, pa.Table]:
+    """Verification tables with the loop closures the back end rejected marked ``back_end``."""
+    out = dict(tables)
+    back = loop_closures.filter(pc.equal(loop_closures["status"], "back_end"))
+    for sa, ka, sb, kb in zip(
+        back["session_a"].to_pylist(),
+        back["keyframe_a"].to_pylist(),
+        back["session_b"].to_pylist(),
+        back["keyframe_b"].to_pylist(),
+        strict=True,
+    ):
+        t = out[(sa, sb)]
+        hit = (
+            (np.asarray(t["keyframe_a"].to_numpy()) == ka)
+            & (np.asarray(t["keyframe_b"].to_numpy()) == kb)
+            & np.asarray(t["accepted"].to_numpy(zero_copy_only=False))
+        )
+        reasons = np.asarray(t["reason"].to_pylist(), dtype=object)
+        reasons[hit] = "back_end"
+        out[(sa, sb)] = with_fates(t, reasons)
+    return out
+
+
+def session_summary_table(
+    names: Sequence[str],
+    keyframes: Mapping[str, int],
+    check: SessionCheck,
+    result: OptimizeResult,
+) -> pa.Table:
+    """One row per session: its state in the merge, its support and how far it was bent."""
+    rows = []
+    for s in names:
+        r = result.sessions[s]
+        verdict = check.selection.sessions.get(s)
+        state = verdict.state if verdict is not None else ("placed" if r.connected else "alone")
+        if s == result.reference_session:
+            state = "reference"
+        elif state == "placed" and not r.connected:
+            state = "rejected"  # its placing loop closures fell to the back end
+        rows.append(
+            {
+                "session": s,
+                "keyframes": keyframes[s],
+                "state": state,
+                "connected": r.connected,
+                "support": verdict.support if verdict else 0,
+                "competitor": verdict.competitor if verdict else 0,
+                "bend_t_max": r.bend_t_max,
+                "bend_r_max": r.bend_r_max,
+                "bent": r.bent,
+            }
+        )
+    return check_table(
+        "session_summary", pa.Table.from_pylist(rows, schema=table_schema("session_summary"))
+    )
+
+
+def _lc_schema() -> pa.Schema:
     return table_schema("loop_closures")
 
 
@@ -320,9 +429,29 @@ def run_merge(
         metrics.add("verify", f"accepted_by/{guess}", n, "count")
     reused["verify"] = [] if ver.pairs_reused == 0 else [f"{ver.pairs_reused} pairs"]
 
-    loop_closures = loop_closure_table(work, names, method, cfg)
+    with metrics.timed("consistency"):
+        check = check_sessions(
+            verification_tables(work, names, method),
+            session_odometry(work, names),
+            {s: _sorted_keyframes(work, s) for s in names},
+            cfg.verify.pcm_noise(),
+            cfg.consistency,
+        )
+    metrics.add("consistency", "placements", len(check.hypotheses), "count")
+    metrics.add("consistency", "chosen", len(check.selection.chosen), "count")
+    for v in check.selection.sessions.values():
+        metrics.add("consistency", "support", v.support, "count", session=v.session)
+        metrics.add("consistency", "competitor", v.competitor, "count", session=v.session)
+        metrics.add(
+            "consistency", "ambiguous", float(v.state == "ambiguous"), "bool", session=v.session
+        )
+
+    loop_closures = loop_closure_table(work, names, check.tables, cfg)
     with metrics.timed("optimize"):
         result = optimize(work, names, loop_closures, cfg.optimize, progress=report("optimize"))
+    loop_closures = with_back_end(loop_closures, result)
+    final_tables = rejected_by_back_end(check.tables, loop_closures)
+    metrics.add("optimize", "rejected_by_back_end", result.loop_status.count("back_end"), "count")
     metrics.add("optimize", "scan_factors", result.num_scan_factors, "count")
     metrics.add("optimize", "iterations", result.iterations, "count")
     metrics.add("optimize", "error_initial", result.initial_error, "cost")
@@ -334,6 +463,10 @@ def run_merge(
         metrics.add("optimize", f"seconds/{phase}", phase_s, "s")
     for s, r in result.sessions.items():
         metrics.add("optimize", "connected", float(r.connected), "bool", session=s)
+        metrics.add("optimize", "bend_t_max", r.bend_t_max, "m", session=s)
+        metrics.add("optimize", "bend_r_max", r.bend_r_max, "deg", session=s)
+        metrics.add("optimize", "bent", float(r.bent), "bool", session=s)
+    summary_table = session_summary_table(names, keyframes, check, result)
 
     with metrics.timed("export"):
         sessions = merged_sessions(work, result, names)
@@ -349,17 +482,32 @@ def run_merge(
             overwrite=overwrite,
         )
     outputs["config.json"] = write_effective_config(out, cfg, logs)
-    for name in ("candidates", "verification"):
-        pieces = [read_table(name, p) for p in sorted((work / name).glob(f"*-{method}.parquet"))]
-        if pieces:
-            table = pa.concat_tables([p.replace_schema_metadata(None) for p in pieces])
-            from gmld_logs.tables import write_table
-
+    pieces = [
+        read_table("candidates", p)
+        for p in sorted((work / "candidates").glob(f"*-{method}.parquet"))
+    ]
+    finals = {
+        "candidates": pieces,
+        "verification": [t for _, t in sorted(final_tables.items())],
+        "placements": [check.placements],
+        "session_summary": [summary_table],
+    }
+    for name, parts in finals.items():
+        if parts:
+            table = pa.concat_tables([p.replace_schema_metadata(None) for p in parts])
             write_table(name, table, out / f"{name}.parquet")
             outputs[f"{name}.parquet"] = out / f"{name}.parquet"
     seconds = {
         st: metrics.seconds(st)
-        for st in ("ingest", "describe", "candidates", "verify", "optimize", "export")
+        for st in (
+            "ingest",
+            "describe",
+            "candidates",
+            "verify",
+            "consistency",
+            "optimize",
+            "export",
+        )
     }
     metrics.add("merge", "seconds", sum(seconds.values()), "s")
     metrics.write(out / "metrics.parquet")
@@ -371,11 +519,26 @@ def run_merge(
         reference=result.reference_session,
         keyframes=keyframes,
         candidates=ver.candidates,
-        accepted=ver.accepted,
-        reasons=ver.reasons,
+        accepted=result.loop_status.count("used"),
+        reasons=_reasons(final_tables),
         accepted_by=ver.accepted_by,
         scan_factors=result.num_scan_factors,
         seconds=seconds,
         reused=reused,
         outputs=outputs,
+        states=dict(
+            zip(
+                summary_table["session"].to_pylist(),
+                summary_table["state"].to_pylist(),
+                strict=True,
+            )
+        ),
+        bent=[s for s, r in result.sessions.items() if r.bent],
+        notes=check.selection.notes + result.notes,
     )
+
+
+def _reasons(tables: Mapping[Pair, pa.Table]) -> dict[str, int]:
+    """How many candidates ended with each reason."""
+    counts = Counter(r for t in tables.values() for r in t["reason"].to_pylist())
+    return {r: counts.get(r, 0) for r in REASONS}

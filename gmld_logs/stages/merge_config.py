@@ -10,6 +10,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 from gmld_logs.ingest.options import IngestOptions
 from gmld_logs.stages.candidates import CandidatesConfig
 from gmld_logs.stages.optimize import OptimizeConfig
+from gmld_logs.stages.session_consistency import SessionConsistencyConfig
 from gmld_logs.stages.verify import VerifyConfig
 
 
@@ -90,5 +91,6 @@ class MergeConfig(BaseModel):
     describe: DescribeConfig = Field(default_factory=DescribeConfig)
     candidates: CandidatesConfig = Field(default_factory=CandidatesConfig)
     verify: VerifyConfig = Field(default_factory=VerifyConfig)
+    consistency: SessionConsistencyConfig = Field(default_factory=SessionConsistencyConfig)
     optimize: OptimizeConfig = Field(default_factory=OptimizeConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)

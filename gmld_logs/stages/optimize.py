@@ -43,7 +43,6 @@ from gmld_logs.stages.scan_factor import GicpCloud, ScanMatchingFactor, nearest_
 from gmld_logs.tables import (
     PARQUET_COMPRESSION,
     atomic_path,
-    check_table,
     matrices_from_column,
     read_table,
     table_schema,
@@ -90,8 +89,35 @@ class OptimizeConfig(BaseModel):
     prior_sigma: float = Field(
         1e-4, gt=0, description="Sigma (m and rad) of the prior on the reference's first keyframe."
     )
+    robust: Literal["gnc", "none"] = Field(
+        "gnc",
+        description="gnc: graduated non-convexity with a truncated least squares loss on the "
+        "loop closures (odometry and the prior known inliers); loop closures it weighs below "
+        "min_weight are rejected (status back_end) and the graph is solved again without them. "
+        "none: every loop closure is used.",
+    )
+    gnc_probability: float = Field(
+        0.99,
+        gt=0,
+        lt=1,
+        description="A loop closure is an inlier while its whitened error is below the "
+        "chi-square quantile of this probability (6 dof).",
+    )
+    min_weight: float = Field(
+        0.5,
+        ge=0,
+        le=1,
+        description="Loop closures the robust optimisation weighs below this are rejected.",
+    )
+    bend_t: float = Field(
+        0.5,
+        gt=0,
+        description="Flag a session whose relative motion between two consecutive keyframes "
+        "the merge changed by more than this (m).",
+    )
+    bend_r_deg: float = Field(2.0, gt=0, description="The same for the rotation (deg).")
     loop_kernel: Literal["none", "huber", "cauchy"] = Field(
-        "huber", description="Robust kernel on loop-closure factors."
+        "huber", description="Robust kernel on loop-closure factors in the final solves."
     )
     loop_kernel_width: float = Field(
         3.0, gt=0, description="Kernel width in whitened units (sigmas)."
@@ -148,6 +174,9 @@ class SessionResult:
     poses_without_scan_matching: F64  # (n, 4, 4) after the first optimisation
     initial_poses: F64  # (n, 4, 4) the initial values: odometry placed by the loop closures
     connected: bool
+    bend_t_max: float = 0.0  # largest change of a consecutive relative motion (m) ...
+    bend_r_max: float = 0.0  # ... and of its rotation (deg), merged map against odometry
+    bent: bool = False  # above bend_t / bend_r_deg
 
 
 @dataclass
@@ -169,6 +198,8 @@ class OptimizeResult:
     scan_factors_per_round: list[int]
     seconds: dict[str, float]
     notes: list[str] = field(default_factory=list)
+    loop_weights: F64 = field(default_factory=lambda: np.zeros(0))  # per input loop closure
+    loop_status: list[str] = field(default_factory=list)  # used, back_end or unconnected
     poses_path: Path | None = None
     scan_factors_path: Path | None = None
 
@@ -211,6 +242,7 @@ class _Closures:
     T: F64  # (n, 4, 4) T_a_b
     info: F64  # (n, 6, 6) [tx..rz]
     ignored: int
+    rows: I64 = field(default_factory=lambda: np.zeros(0, np.int64))  # rows of the input table
 
 
 def _orthonormal(T: F64) -> F64:
@@ -316,16 +348,26 @@ def _load_points(work: Path, session: _Session, voxel: float) -> list[F32]:
     return [by_id[int(k)] for k in session.keyframes]
 
 
+_LOOP_COLUMNS = ("session_a", "keyframe_a", "session_b", "keyframe_b", "T_a_b", "information")
+
+
 def _loop_closures(
     table: pa.Table | None, sessions: list[_Session], index: dict[str, int]
 ) -> _Closures:
     empty = np.zeros(0, np.int64)
     if table is None or table.num_rows == 0:
-        return _Closures(empty, empty, empty, empty, np.zeros((0, 4, 4)), np.zeros((0, 6, 6)), 0)
-    try:
-        table = check_table("loop_closures", table)
-    except SchemaError as err:
-        raise SchemaError(f"loop closures: {err}") from err
+        return _Closures(
+            empty, empty, empty, empty, np.zeros((0, 4, 4)), np.zeros((0, 6, 6)), 0, empty
+        )
+    schema = table_schema("loop_closures")
+    for col in _LOOP_COLUMNS:  # weight and status are the stage's output, not its input
+        if col not in table.column_names:
+            raise SchemaError(
+                f"loop closures: no column {col!r}; build them with the loop_closures schema"
+            )
+    table = table.select(list(_LOOP_COLUMNS)).cast(
+        pa.schema([schema.field(c) for c in _LOOP_COLUMNS])
+    )
     names_a = table["session_a"].to_pylist()
     names_b = table["session_b"].to_pylist()
     known = np.array([a in index and b in index for a, b in zip(names_a, names_b, strict=True)])
@@ -343,7 +385,7 @@ def _loop_closures(
     T = _orthonormal(matrices_from_column(kept["T_a_b"]))
     info = matrices_from_column(kept["information"], 6)
     _check_information(info, "loop closures")
-    return _Closures(sa, ka, sb, kb, T, info, int(np.sum(~known)))
+    return _Closures(sa, ka, sb, kb, T, info, int(np.sum(~known)), np.flatnonzero(known))
 
 
 def gtsam_information(info_txyz: F64) -> F64:
@@ -592,6 +634,108 @@ def _merged_poses_table(
     )
 
 
+def _reference_component(
+    c: _Closures, active: NDArray[np.bool_], ref: int, count: int
+) -> tuple[list[int], I64]:
+    """Sessions joined to ``ref`` by the ``active`` loop closures, and those closures' rows."""
+    inter = active & (c.sa != c.sb)
+    link = coo_matrix((np.ones(int(inter.sum())), (c.sa[inter], c.sb[inter])), shape=(count, count))
+    _, label = connected_components(link, directed=False)
+    component = [k for k in range(count) if label[k] == label[ref]]
+    inside = active & np.isin(c.sa, component) & np.isin(c.sb, component)
+    return component, np.flatnonzero(inside)
+
+
+def _pose_graph(
+    data: list[_Session],
+    component: list[int],
+    ref: int,
+    c: _Closures,
+    sel: I64,
+    cfg: OptimizeConfig,
+    kernel: bool,
+) -> tuple[Any, F64, int, list[int]]:
+    """The pose graph of ``component``: prior, odometry, the loop closures ``sel`` (under
+    ``loop_kernel`` when ``kernel``); its initial poses, key count and the odometry and prior
+    factors' indices (known inliers)."""
+    offset = 0
+    for k in component:
+        data[k].offset = offset
+        offset += len(data[k].keyframes)
+    align = _initial_alignments(data, component, ref, _subset(c, sel))
+    initial = np.concatenate([align[k] @ data[k].T_odom for k in component])
+    graph = gtsam.NonlinearFactorGraph()
+    ref_s = data[ref]
+    graph.add(
+        gtsam.PriorFactorPose3(
+            ref_s.offset,
+            gtsam.Pose3(initial[ref_s.offset]),
+            gtsam.noiseModel.Isotropic.Sigma(6, cfg.prior_sigma),
+        )
+    )
+    for k in component:
+        s = data[k]
+        for a, b, T, info in zip(s.edge_from, s.edge_to, s.edge_pose, s.edge_info, strict=True):
+            graph.add(
+                gtsam.BetweenFactorPose3(
+                    s.offset + int(a), s.offset + int(b), gtsam.Pose3(T), _gaussian(info)
+                )
+            )
+    known = list(range(int(graph.size())))
+    for row in sel.tolist():
+        key_a = data[int(c.sa[row])].offset + int(c.ka[row])
+        key_b = data[int(c.sb[row])].offset + int(c.kb[row])
+        noise = _gaussian(c.info[row])
+        graph.add(
+            gtsam.BetweenFactorPose3(
+                key_a, key_b, gtsam.Pose3(c.T[row]), _robust(noise, cfg) if kernel else noise
+            )
+        )
+    return graph, initial, offset, known
+
+
+def _subset(c: _Closures, rows: I64) -> _Closures:
+    return _Closures(
+        c.sa[rows], c.ka[rows], c.sb[rows], c.kb[rows], c.T[rows], c.info[rows], 0, c.rows[rows]
+    )
+
+
+def _gnc_weights(graph: Any, initial: Any, known: list[int], cfg: OptimizeConfig) -> F64:
+    """Weights that GNC with a truncated least squares loss gives the non-``known`` factors."""
+    params = gtsam.GncLMParams(gtsam.LevenbergMarquardtParams())
+    params.setLossType(gtsam.GncLossType.TLS)
+    params.setKnownInliers(gtsam.KeyVector(known))
+    try:
+        gnc = gtsam.GncLMOptimizer(graph, initial, params)
+        gnc.setInlierCostThresholdsAtProbability(cfg.gnc_probability)
+        gnc.optimize()
+    except RuntimeError as err:
+        raise StageError(
+            f"optimize: the robust optimisation failed ({' '.join(str(err).split())}); "
+            "check the edges' and loop closures' information matrices, or set optimize.robust "
+            "to none"
+        ) from err
+    return np.asarray(gnc.getWeights(), np.float64)[len(known) :]
+
+
+def _per_row(rows: I64, values: NDArray[Any], count: int, fill: Any) -> NDArray[Any]:
+    out = np.full(count, fill, dtype=values.dtype)
+    out[rows] = values
+    return out
+
+
+def odometry_bend(T_odom: F64, T_map: F64) -> tuple[float, float]:
+    """Largest change (m, deg) of the motion between consecutive keyframes, map vs odometry."""
+    if len(T_odom) < 2:
+        return 0.0, 0.0
+    rel_in = inverse(T_odom[:-1]) @ T_odom[1:]
+    rel_out = inverse(T_map[:-1]) @ T_map[1:]
+    D = inverse(rel_in) @ rel_out
+    t = np.linalg.norm(D[:, :3, 3], axis=1)
+    r = np.degrees(Rotation.from_matrix(_orthonormal(D)[:, :3, :3]).magnitude())
+    return float(t.max()), float(r.max())
+
+
 def optimize(
     work: Path,
     sessions: Sequence[str],
@@ -628,60 +772,34 @@ def optimize(
         tick()
     index = {n: k for k, n in enumerate(names)}
     closures = _loop_closures(loop_closures, data, index)
+    n_rows = 0 if loop_closures is None else loop_closures.num_rows
     ref = _choose_reference(names, closures, cfg)
 
-    inter = closures.sa != closures.sb
-    link = coo_matrix(
-        (np.ones(int(inter.sum())), (closures.sa[inter], closures.sb[inter])),
-        shape=(len(names), len(names)),
-    )
-    _, label = connected_components(link, directed=False)
-    component = [k for k in range(len(names)) if label[k] == label[ref]]
-    unconnected = [names[k] for k in range(len(names)) if label[k] != label[ref]]
+    seconds["load"] = time.perf_counter() - t0
+
+    t0 = time.perf_counter()
+    active = np.ones(len(closures.sa), bool)
+    weights = np.ones(len(closures.sa))
+    component, sel = _reference_component(closures, active, ref, len(names))
+    if cfg.robust == "gnc" and len(sel):
+        graph, initial, _, known = _pose_graph(data, component, ref, closures, sel, cfg, False)
+        w = _gnc_weights(graph, _values_of(initial), known, cfg)
+        weights[sel] = w
+        active[sel[w < cfg.min_weight]] = False
+        component, sel = _reference_component(closures, active, ref, len(names))
+    seconds["robust"] = time.perf_counter() - t0
+    status = np.where(active, "used", "back_end").astype(object)
+    status[active & ~np.isin(np.arange(len(active)), sel)] = "unconnected"
+    unconnected = [names[k] for k in range(len(names)) if k not in component]
     if unconnected:
         notes.append(
             f"not connected to the reference session {names[ref]!r} by any loop closure, left in "
             f"their own odometry frames: {', '.join(unconnected)}"
         )
-    in_comp = np.isin(closures.sa, component) & np.isin(closures.sb, component)
-    ignored = closures.ignored + int(np.sum(~in_comp))
-    sel = np.flatnonzero(in_comp)
-
-    offset = 0
-    for k in component:
-        data[k].offset = offset
-        offset += len(data[k].keyframes)
-    num_keys = offset
-    seconds["load"] = time.perf_counter() - t0
+    ignored = closures.ignored + int(np.sum(status == "unconnected"))
 
     t0 = time.perf_counter()
-    align = _initial_alignments(data, component, ref, closures)
-    initial = np.concatenate([align[k] @ data[k].T_odom for k in component])
-    base = gtsam.NonlinearFactorGraph()
-    ref_s = data[ref]
-    base.add(
-        gtsam.PriorFactorPose3(
-            ref_s.offset,
-            gtsam.Pose3(initial[ref_s.offset]),
-            gtsam.noiseModel.Isotropic.Sigma(6, cfg.prior_sigma),
-        )
-    )
-    for k in component:
-        s = data[k]
-        for a, b, T, info in zip(s.edge_from, s.edge_to, s.edge_pose, s.edge_info, strict=True):
-            base.add(
-                gtsam.BetweenFactorPose3(
-                    s.offset + int(a), s.offset + int(b), gtsam.Pose3(T), _gaussian(info)
-                )
-            )
-    for c in sel:
-        key_a = data[int(closures.sa[c])].offset + int(closures.ka[c])
-        key_b = data[int(closures.sb[c])].offset + int(closures.kb[c])
-        base.add(
-            gtsam.BetweenFactorPose3(
-                key_a, key_b, gtsam.Pose3(closures.T[c]), _robust(_gaussian(closures.info[c]), cfg)
-            )
-        )
+    base, initial, num_keys, _ = _pose_graph(data, component, ref, closures, sel, cfg, True)
     values0 = _values_of(initial)
     initial_error = float(base.error(values0))
     seconds["build"] = time.perf_counter() - t0
@@ -790,7 +908,17 @@ def optimize(
         poses = current[sl] if inside else s.T_odom_raw.copy()
         poses0 = first[sl] if inside else s.T_odom_raw.copy()
         start = initial[sl] if inside else s.T_odom_raw.copy()
-        results[s.name] = SessionResult(s.name, s.keyframes, s.stamps, poses, poses0, start, inside)
+        bend_t, bend_r = odometry_bend(s.T_odom, poses) if inside else (0.0, 0.0)
+        bent = bend_t > cfg.bend_t or bend_r > cfg.bend_r_deg
+        if bent:
+            notes.append(
+                f"session {s.name}: the merge changed its motion between consecutive keyframes "
+                f"by up to {bend_t:.2f} m / {bend_r:.2f} deg (optimize.bend_t {cfg.bend_t} m, "
+                f"bend_r_deg {cfg.bend_r_deg} deg): its odometry was bent, check the merge"
+            )
+        results[s.name] = SessionResult(
+            s.name, s.keyframes, s.stamps, poses, poses0, start, inside, bend_t, bend_r, bent
+        )
         final_list.append(poses)
         first_list.append(poses0)
         connected_flags.append(inside)
@@ -824,6 +952,8 @@ def optimize(
         scan_factors_per_round=per_round,
         seconds=seconds,
         notes=notes,
+        loop_weights=_per_row(closures.rows, weights, n_rows, 0.0),
+        loop_status=_per_row(closures.rows, status, n_rows, "unconnected").tolist(),
         poses_path=poses_path,
         scan_factors_path=scan_path,
     )

@@ -92,8 +92,12 @@ REASONS = (
     "inlier_ratio",
     "gicp_error",
     "consistency",
+    "support",
+    "cross_session",
+    "ambiguous",
+    "back_end",
 )
-_KEY_VERSION = "verify/3"
+_KEY_VERSION = "verify/4"
 _V = TypeVar("_V")
 
 
@@ -193,7 +197,14 @@ class VerifyConfig(BaseModel):
     )
     pcm_quantile: float = Field(0.99, gt=0, lt=1, description="Chi-square quantile (6 dof).")
     pcm_min_clique: int = Field(
-        1, ge=1, description="Accept nothing from a pair whose consistent set is smaller."
+        1, ge=1, description="Consistent sets smaller than this are no placement of a pair."
+    )
+    pcm_hypotheses: int = Field(
+        3,
+        ge=1,
+        le=10,
+        description="Consistent sets kept per session pair, largest first: the placements the "
+        "cross-session check (section consistency) chooses among.",
     )
 
     def pcm_noise(self) -> cons.PcmNoise:
@@ -457,7 +468,7 @@ def _covariances(info: F64) -> F64:
     return np.asarray(np.linalg.inv(info + lam[:, None, None] * np.eye(6)), np.float64)
 
 
-def pcm_accept(
+def pcm_hypotheses(
     a: SessionInputs,
     b: SessionInputs,
     keyframes_a: NDArray[np.int64],
@@ -465,11 +476,17 @@ def pcm_accept(
     T_a_b: F64,
     information: F64 | None,
     cfg: VerifyConfig,
-) -> NDArray[np.bool_]:
-    """PCM over loop closures of one session pair: which are in the maximum consistent set."""
+) -> NDArray[np.int64]:
+    """PCM over loop closures of one session pair: each one's consistent set, ``-1`` for none.
+
+    Set 0 is the maximum clique of the consistency graph, set 1 the maximum clique of what is
+    left, and so on for ``pcm_hypotheses`` sets; sets smaller than ``pcm_min_clique`` are left
+    out. Each set is one placement of session b in session a.
+    """
     m = len(T_a_b)
+    rank = np.full(m, -1, np.int64)
     if m == 0:
-        return np.zeros(0, bool)
+        return rank
     ra, rb = a.rows(keyframes_a), b.rows(keyframes_b)
     cov = _covariances(information) if information is not None else None
     d2 = cons.pcm_mahalanobis(
@@ -481,11 +498,18 @@ def pcm_accept(
         cfg.pcm_noise(),
         Z_cov=cov,
     )
-    clique = cons.max_clique(cons.pcm_adjacency(d2, cfg.pcm_quantile), cfg.clique_exact_limit)
-    keep = np.zeros(m, bool)
-    if len(clique.members) >= cfg.pcm_min_clique:
-        keep[clique.members] = True
-    return keep
+    adj = cons.pcm_adjacency(d2, cfg.pcm_quantile)
+    left = np.arange(m)
+    for h in range(cfg.pcm_hypotheses):
+        if len(left) == 0:
+            break
+        clique = cons.max_clique(adj[np.ix_(left, left)], cfg.clique_exact_limit)
+        members = left[np.asarray(clique.members, np.int64)]
+        if len(members) < cfg.pcm_min_clique:
+            break
+        rank[members] = h
+        left = np.setdiff1d(left, members)
+    return rank
 
 
 def verify_pair(
@@ -549,8 +573,10 @@ def verification_table(
     T = np.stack([r.T for r in regs]) if regs else np.zeros((0, 4, 4))
     info = np.stack([r.information for r in regs]) if regs else np.zeros((0, 6, 6))
     passed = np.flatnonzero(reasons == "accepted")
+    hypothesis = np.full(len(regs), -1, np.int64)
+    hypothesis[passed] = 0
     if cfg.pcm and len(passed):
-        keep = pcm_accept(
+        hypothesis[passed] = pcm_hypotheses(
             a,
             b,
             kf_a[passed],
@@ -559,7 +585,7 @@ def verification_table(
             info[passed] if cfg.pcm_use_gicp_covariance else None,
             cfg,
         )
-        reasons[passed[~keep]] = "consistency"
+        reasons[passed[hypothesis[passed] != 0]] = "consistency"
     accepted = reasons == "accepted"
     table = pa.table(
         {
@@ -579,6 +605,7 @@ def verification_table(
             "information": pa.FixedSizeListArray.from_arrays(
                 pa.array(np.ascontiguousarray(info, np.float64).reshape(-1)), 36
             ),
+            "hypothesis": pa.array(hypothesis, pa.int32()),
             "accepted": pa.array(accepted, pa.bool_()),
             "reason": pa.array(reasons.tolist(), pa.string()),
         }

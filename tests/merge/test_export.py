@@ -144,6 +144,8 @@ def _loop_closures(a: MergedSession, b: MergedSession, pairs: list[tuple[int, in
             "inter_scan_distance": pa.array(np.linspace(0.2, 0.4, m), pa.float32()),
             "inlier_ratio": pa.array(np.linspace(0.7, 0.9, m)),
             "gicp_error": pa.array(np.linspace(0.01, 0.03, m)),
+            "weight": pa.array(np.ones(m)),
+            "status": ["used"] * m,
         },
         schema=table_schema("loop_closures"),
     )

@@ -15,6 +15,7 @@ from gmld_logs.errors import ConfigError
 from gmld_logs.sim.simulate import SimulateOptions, simulate
 from gmld_logs.stages.fpfh import FpfhDescriber
 from gmld_logs.stages.merge import run_merge
+from gmld_logs.stages.verify import REASONS
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -78,15 +79,8 @@ def test_merge_writes_every_output_and_reuses_work(logs: list[Path], tmp_path: P
     )
     verification = pl.read_parquet(out / "verification.parquet")
     assert verification.height == first.candidates
-    assert set(verification["reason"]) <= {
-        "accepted",
-        "svd",
-        "gicp_failed",
-        "distance",
-        "inlier_ratio",
-        "gicp_error",
-        "consistency",
-    }
+    assert set(verification["reason"]) <= set(REASONS)
+    assert "hypothesis" in verification.columns
     assert json.loads((out / "config.json").read_text())["merge"]["describe"]["method"] == "fpfh"
     # one more session: the first pair's work is reused, only pairs with the new one computed
     second = run_merge(logs, out, cfg, describer=FpfhDescriber())  # type: ignore[arg-type]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import gtsam
 import numpy as np
@@ -35,7 +36,13 @@ from gmld_logs.stages.scan_factor import (
     scan_matching_factor,
     whitened_system,
 )
-from gmld_logs.tables import points_column, read_table, transforms_column, write_table
+from gmld_logs.tables import (
+    matrices_from_column,
+    points_column,
+    read_table,
+    transforms_column,
+    write_table,
+)
 
 F64 = NDArray[np.float64]
 SENSOR_RANGE = 25.0
@@ -484,3 +491,55 @@ def test_scan_matching_corrects_an_offset_loop_closure(tmp_path: Path) -> None:
     assert min(last["overlap"].to_pylist()) >= cfg.scan_overlap_min
     assert set(last["session_a"].to_pylist()) == {a.name}
     assert min(last["inliers"].to_pylist()) > 0
+
+
+def test_back_end_alone_rejects_an_outlier_loop_closure(tmp_path: Path) -> None:
+    """An outlier that reached the back end (3 m and 10 deg off) is weighed out by GNC: the
+    merge lands where the true loop closures put it; without the robust back end it does not."""
+    a, b, _ = _street(tmp_path, seed=4, yaw_bias=0.0, noise=0.002, with_c=False)
+    rng = np.random.default_rng(1)
+    good = _closures(a, b, _matching(a, b, 4), rng, noise=0.002)
+    bad = _closures(a, b, [(5, 20)], rng, offset=(3.0, 1.0, 0.0))
+    Z = matrices_from_column(bad["T_a_b"]) @ _pose(0.0, 0.0, np.radians(10.0), 0.0)
+    bad = bad.set_column(bad.schema.get_field_index("T_a_b"), "T_a_b", transforms_column(Z))
+    lc = pa.concat_tables([good, bad])
+    T_map_world = a.odom[0] @ inverse(a.gt[0])
+
+    def b_error(result: Any) -> float:
+        moved = result.poses[b.name][:, :3, 3] - (T_map_world @ b.gt)[:, :3, 3]
+        return float(np.linalg.norm(moved, axis=1).max())
+
+    robust = optimize(
+        tmp_path, [a.name, b.name], lc, OptimizeConfig(scan_matching=False, loop_kernel="none")
+    )
+    assert robust.loop_status == ["used"] * good.num_rows + ["back_end"]
+    assert robust.loop_weights[-1] < 0.5 and np.all(robust.loop_weights[:-1] > 0.5)
+    assert robust.num_loop_closures == good.num_rows
+    plain = optimize(
+        tmp_path,
+        [a.name, b.name],
+        lc,
+        OptimizeConfig(scan_matching=False, loop_kernel="none", robust="none"),
+    )
+    assert plain.loop_status == ["used"] * lc.num_rows
+    assert b_error(robust) < 0.1 < b_error(plain), (b_error(robust), b_error(plain))
+    assert not robust.sessions[b.name].bent
+
+
+def test_bent_odometry_is_flagged(tmp_path: Path) -> None:
+    """Loop closures that pull the far end of b 8 m sideways bend its odometry: flagged."""
+    a, b, _ = _street(tmp_path, seed=5, yaw_bias=0.0, noise=0.002, with_c=False)
+    rng = np.random.default_rng(2)
+    pairs = _matching(a, b, 3)
+    near, far = pairs[: len(pairs) // 2], pairs[len(pairs) // 2 :]
+    lc = pa.concat_tables(
+        [_closures(a, b, near, rng, 0.002), _closures(a, b, far, rng, 0.002, (0.0, 8.0, 0.0))]
+    )
+    cfg = OptimizeConfig(scan_matching=False, robust="none", loop_kernel="none")
+    result = optimize(tmp_path, [a.name, b.name], lc, cfg)
+    assert result.sessions[b.name].bent
+    assert result.sessions[b.name].bend_t_max > cfg.bend_t
+    assert any("bent" in note for note in result.notes)
+    fine = optimize(tmp_path, [a.name, b.name], _closures(a, b, pairs, rng, 0.002), cfg)
+    assert not fine.sessions[b.name].bent
+    assert fine.sessions[b.name].bend_t_max < 0.05
