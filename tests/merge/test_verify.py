@@ -23,10 +23,12 @@ from gmld_logs.stages.describe import (
     read_descriptions,
 )
 from gmld_logs.stages.verify import (
+    SessionInputs,
     VerifyConfig,
     _blocks,
     candidates_path,
     load_session_inputs,
+    pcm_hypotheses,
     run_verify,
     stored_key,
     verification_path,
@@ -459,3 +461,29 @@ def test_yaw_hypotheses_start_from_the_hypothesis_that_matches(tmp_path: Path) -
         assert out["reason"][i].as_py() == "accepted", pair
         dt, dr = _errors(T[i], hopeless.truth[pair])
         assert dt < 0.05 and dr < 0.2
+
+
+def test_pcm_hypotheses_rank_the_consistent_sets_of_a_pair() -> None:
+    """Loop closures at two placements of b (the truth and 40 m along x): two sets, the larger
+    first; a lone outlier joins neither when sets need two members."""
+    n = 30
+    T = np.tile(np.eye(4), (n, 1, 1))
+    T[:, 0, 3] = 2.0 * np.arange(n)
+    path = 2.0 * np.arange(n, dtype=np.float64)
+    a = SessionInputs("A", np.arange(n), T, path, {}, {})
+    b = SessionInputs("B", np.arange(n), T.copy(), path, {}, {})
+    shift = np.eye(4)
+    shift[0, 3] = 40.0
+    true_k = np.arange(0, 12)
+    alias_k = np.arange(15, 22)
+    Z_true = np.tile(np.eye(4), (len(true_k), 1, 1))  # b's keyframe k is a's keyframe k
+    Z_alias = np.stack([se3.inverse(T[k]) @ shift @ T[k] for k in alias_k])
+    odd = np.eye(4)
+    odd[1, 3] = 9.0
+    Z = np.concatenate([Z_true, Z_alias, odd[None]])
+    ka = np.concatenate([true_k, alias_k, [25]])
+    cfg = VerifyConfig(pcm_min_clique=2, pcm_hypotheses=3)
+    rank = pcm_hypotheses(a, b, ka, ka.copy(), Z, None, cfg)
+    assert rank.tolist() == [0] * len(true_k) + [1] * len(alias_k) + [-1]
+    one = pcm_hypotheses(a, b, ka, ka.copy(), Z, None, cfg.model_copy(update={"pcm_hypotheses": 1}))
+    assert one.tolist() == [0] * len(true_k) + [-1] * (len(alias_k) + 1)
