@@ -57,6 +57,7 @@ def split_sessions(
     overlap_m: float = 80.0,
     lateral_offset_m: tuple[float, float] = (1.5, 3.5),
     reverse_some: bool = True,
+    reverse_alternate: bool = False,
     jitter: float = 0.2,
     session_gap_s: float = 86_400.0,
 ) -> list[SessionPlan]:
@@ -65,9 +66,10 @@ def split_sessions(
     The path is cut into ``n_sessions`` stretches of about equal length (cut points moved by up
     to ``jitter`` of a stretch); each stretch is extended by ``overlap_m / 2`` at both ends, so
     neighbours share ``overlap_m`` metres of road. With ``reverse_some`` at least one session
-    (never session 0) is driven backwards, so some shared stretch is driven both ways. Session 0
-    keeps the source lane; the others shift by a magnitude drawn from ``lateral_offset_m``
-    (``(0, 0)`` for none). Raises :class:`ConfigError` for impossible settings.
+    (never session 0) is driven backwards, so some shared stretch is driven both ways; with
+    ``reverse_alternate`` every odd session is, so every shared stretch is. Session 0 keeps the
+    source lane; the others shift by a magnitude drawn from ``lateral_offset_m`` (``(0, 0)`` for
+    none). Raises :class:`ConfigError` for impossible settings.
     """
     if n_sessions < 1:
         raise ConfigError(f"n_sessions must be >= 1, got {n_sessions}")
@@ -93,6 +95,8 @@ def split_sessions(
     flips[0] = False
     if reverse_some and n_sessions > 1 and not flips.any():
         flips[rng.integers(1, n_sessions)] = True
+    if reverse_alternate:
+        flips = np.arange(n_sessions) % 2 == 1
     side = rng.choice([-1.0, 1.0])
     magnitudes = rng.uniform(lo, hi, n_sessions)
     magnitudes[0] = 0.0
@@ -106,28 +110,17 @@ def split_sessions(
             raise ConfigError(
                 f"{traj.name}: session {k} would hold {len(idx)} pose(s); use fewer sessions"
             )
-        stamps = traj.stamps_ns[idx]
-        poses = traj.T_world_base[idx]
-        if flips[k]:
-            idx = idx[::-1]
-            stamps = stamps[-1] - stamps[::-1]
-            poses = poses[::-1] @ _yaw_flip()
-        else:
-            stamps = stamps - stamps[0]
         # one world side for every session: a reversed base has its y axis the other way round
         offset = float(side * magnitudes[k] * (-1.0 if flips[k] else 1.0)) + 0.0
-        shift = np.eye(4)
-        shift[1, 3] = offset
-        name = f"session_{k}"
-        session_start = SESSION_EPOCH_NS + round(k * session_gap_s * 1e9)
         plans.append(
-            SessionPlan(
-                name=name,
-                indices=idx,
-                trajectory=Trajectory(stamps + session_start, poses @ shift, name),
-                reversed=bool(flips[k]),
+            make_plan(
+                traj,
+                k,
+                idx,
+                reversed_=bool(flips[k]),
                 lateral_offset_m=offset,
                 source_range_m=(float(start), float(end)),
+                session_gap_s=session_gap_s,
             )
         )
     if n_sessions > 1:
@@ -137,6 +130,48 @@ def split_sessions(
                 f"{traj.name}: sessions do not all overlap; increase overlap_m ({overlap_m} m)"
             )
     return plans
+
+
+def make_plan(
+    traj: Trajectory,
+    k: int,
+    idx: I64,
+    *,
+    reversed_: bool = False,
+    lateral_offset_m: float = 0.0,
+    source_range_m: tuple[float, float] | None = None,
+    session_gap_s: float = 86_400.0,
+) -> SessionPlan:
+    """Session ``k`` (``session_<k>``): the source poses ``idx`` (ascending) of ``traj``.
+
+    Driven backwards when ``reversed_`` (the base turned by 180° about z), then shifted
+    ``lateral_offset_m`` along its own y axis; stamps re-based to start at
+    ``SESSION_EPOCH_NS + k * session_gap_s``. ``source_range_m`` defaults to the path
+    distances of the first and last pose.
+    """
+    if source_range_m is None:
+        s = traj.distances()
+        source_range_m = (float(s[idx[0]]), float(s[idx[-1]]))
+    stamps = traj.stamps_ns[idx]
+    poses = traj.T_world_base[idx]
+    if reversed_:
+        idx = idx[::-1]
+        stamps = stamps[-1] - stamps[::-1]
+        poses = poses[::-1] @ _yaw_flip()
+    else:
+        stamps = stamps - stamps[0]
+    shift = np.eye(4)
+    shift[1, 3] = lateral_offset_m
+    name = f"session_{k}"
+    session_start = SESSION_EPOCH_NS + round(k * session_gap_s * 1e9)
+    return SessionPlan(
+        name=name,
+        indices=idx,
+        trajectory=Trajectory(stamps + session_start, poses @ shift, name),
+        reversed=reversed_,
+        lateral_offset_m=lateral_offset_m,
+        source_range_m=source_range_m,
+    )
 
 
 def session_overlaps(

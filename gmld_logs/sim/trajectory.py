@@ -450,66 +450,125 @@ def _grid_walk(
     return route
 
 
-def procedural_road_network(
-    seed: int,
-    *,
-    size: float = 400.0,
-    length: float = 3000.0,
-    block_m: float = 100.0,
-    curved_fraction: float = 0.3,
-    speed_range_mps: tuple[float, float] = (8.0, 12.0),
-    corner_m: float = 15.0,
-    min_turn_radius_m: float = 12.0,
-    rate_hz: float = 10.0,
-    name: str | None = None,
-) -> Trajectory:
-    """A drive over a procedural street grid (``size`` metres square) with revisits.
+@dataclass(frozen=True)
+class StreetGrid:
+    """Streets between the nodes of an ``n`` x ``n`` grid.
 
-    Streets form a jittered grid of ``block_m`` blocks; ``curved_fraction`` of them bow sideways.
-    The route is a random walk without U-turns that runs at least ``length`` metres and drives
-    some street twice in the same direction and some street in the opposite direction. Corners
-    are circular-like fillets starting ``corner_m`` metres before a crossing, wider where needed to
-    keep the turn radius at least ``min_turn_radius_m`` (where the streets leave room), speed
-    varies smoothly in ``speed_range_mps`` (slower in turns), stamps at ``rate_hz`` from 0.
-    The base stays on the ground plane z = 0. Deterministic from ``seed``.
+    Node ``i * n + j`` (column ``i``, row ``j``) lies at ``nodes[i * n + j]``; ``bows`` maps each
+    street ``(a, b)`` (``a < b``, neighbouring nodes) to its sideways bow as a fraction of its
+    length (0: straight). ``block_m`` is the nominal distance between neighbouring nodes.
     """
-    if size < 2 * block_m or length <= 0 or block_m <= 0:
+
+    n: int
+    nodes: F64
+    bows: dict[tuple[int, int], float]
+    block_m: float
+
+    def ij(self, node: int) -> tuple[int, int]:
+        """Column and row of ``node``."""
+        i, j = divmod(node, self.n)
+        return i, j
+
+    def node(self, i: int, j: int) -> int | None:
+        """The node at column ``i``, row ``j``; None outside the grid."""
+        return i * self.n + j if 0 <= i < self.n and 0 <= j < self.n else None
+
+    def step(self, node: int, direction: tuple[int, int]) -> int | None:
+        """The neighbour of ``node`` one street along ``direction`` (di, dj); None off the grid."""
+        i, j = self.ij(node)
+        return self.node(i + direction[0], j + direction[1])
+
+    def direction(self, a: int, b: int) -> tuple[int, int]:
+        """The grid direction (di, dj) of the street from ``a`` to its neighbour ``b``."""
+        (ia, ja), (ib, jb) = self.ij(a), self.ij(b)
+        return ib - ia, jb - ja
+
+    def neighbours(self, node: int) -> list[int]:
+        """Nodes one street away, in the order +i, -i, +j, -j."""
+        steps = (self.step(node, d) for d in ((1, 0), (-1, 0), (0, 1), (0, -1)))
+        return [s for s in steps if s is not None]
+
+    def centre(self) -> int:
+        """The node nearest the middle of the grid."""
+        return self.n // 2 * self.n + self.n // 2
+
+
+def street_grid(
+    rng: np.random.Generator,
+    *,
+    size: float,
+    block_m: float,
+    curved_fraction: float = 0.3,
+    node_jitter: float = 0.05,
+) -> StreetGrid:
+    """A grid of ``block_m`` blocks over ``size`` metres square, centred on the origin.
+
+    Nodes move by up to ``node_jitter`` of a block each way; ``curved_fraction`` of the streets
+    bow sideways by 5-10 % of their length. With both 0 the grid is regular: node ``(i, j)`` at
+    ``(i, j) * step - size / 2``, which for an even number of blocks puts every node on a whole
+    multiple of the block size.
+    """
+    if size < 2 * block_m or block_m <= 0:
         raise ConfigError(
-            f"procedural road network needs size >= 2 * block_m and length > 0 "
-            f"(got size={size}, block_m={block_m}, length={length})"
+            f"a street grid needs size >= 2 * block_m > 0 (got size={size}, block_m={block_m})"
         )
-    v_lo, v_hi = speed_range_mps
-    if not 0 < v_lo <= v_hi:
-        raise ConfigError(f"speed_range_mps must be 0 < low <= high, got {speed_range_mps}")
-    rng = np.random.default_rng(seed)
     n = round(size / block_m) + 1
     step = size / (n - 1)
     gx, gy = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     nodes = np.stack([gx.ravel(), gy.ravel()], axis=1) * step - size / 2
-    nodes = nodes + rng.uniform(-0.05, 0.05, nodes.shape) * step
-    edges: dict[tuple[int, int], float] = {}
+    nodes = nodes + rng.uniform(-node_jitter, node_jitter, nodes.shape) * step
+    bows: dict[tuple[int, int], float] = {}
     for i in range(n):
         for j in range(n):
             here = i * n + j
             for there in ((i + 1) * n + j if i + 1 < n else -1, here + 1 if j + 1 < n else -1):
                 if there >= 0:
                     bow = rng.uniform(0.05, 0.1) * rng.choice([-1.0, 1.0])
-                    edges[(here, there)] = bow if rng.random() < curved_fraction else 0.0
-    route = _grid_walk(rng, nodes, edges, length)
+                    bows[(here, there)] = bow if rng.random() < curved_fraction else 0.0
+    return StreetGrid(n=n, nodes=nodes, bows=bows, block_m=step)
 
+
+@dataclass(frozen=True)
+class DriveStyle:
+    """How a route is driven: speed band, corner fillets and the pose rate."""
+
+    speed_range_mps: tuple[float, float] = (8.0, 12.0)
+    corner_m: float = 15.0
+    min_turn_radius_m: float = 12.0
+    rate_hz: float = 10.0
+
+
+def route_drive(
+    grid: StreetGrid,
+    route: Sequence[int],
+    rng: np.random.Generator,
+    style: DriveStyle,
+    name: str,
+) -> Trajectory:
+    """Drive ``route`` (a node sequence, each step one street of ``grid``) in ``style``.
+
+    Corners are circular-like fillets starting ``corner_m`` metres before a crossing, wider where
+    needed to keep the turn radius at least ``min_turn_radius_m`` (where the streets leave
+    room); speed varies smoothly in ``speed_range_mps`` (slower in turns, its phase drawn from
+    ``rng``); stamps at ``rate_hz`` from 0; the base on the plane z = 0.
+    """
+    v_lo, v_hi = style.speed_range_mps
+    if not 0 < v_lo <= v_hi:
+        raise ConfigError(f"speed_range_mps must be 0 < low <= high, got {style.speed_range_mps}")
     # dense centre line (<= 1 m spacing), each street the same geometry in both directions
+    nodes = grid.nodes
     pieces: list[F64] = []
     for a, b in itertools.pairwise(route):
         lo, hi = min(a, b), max(a, b)
         d = nodes[hi] - nodes[lo]
         seg_len = float(np.linalg.norm(d))
         u = np.linspace(0.0, 1.0, max(int(np.ceil(seg_len)), 2) + 1)
-        bow = edges[(lo, hi)] * seg_len * np.sin(np.pi * u)
+        bow = grid.bows[(lo, hi)] * seg_len * np.sin(np.pi * u)
         pts = nodes[lo] + u[:, None] * d + bow[:, None] * (np.array([-d[1], d[0]]) / seg_len)
         pieces.append((pts if a == lo else pts[::-1])[:-1])
     corners = np.cumsum([0] + [len(p) for p in pieces])[1:-1]
     pieces.append(nodes[route[-1]][None, :])
-    xy = _round_corners(np.vstack(pieces), corners, corner_m, min_turn_radius_m)
+    xy = _round_corners(np.vstack(pieces), corners, style.corner_m, style.min_turn_radius_m)
     s0 = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
     grid_s = np.arange(0.0, s0[-1], 1.0)
     xy = np.stack([np.interp(grid_s, s0, xy[:, a]) for a in range(2)], axis=1)
@@ -528,7 +587,7 @@ def procedural_road_network(
     v = np.clip(_smooth1d(v, 15.0), v_lo, v_hi)
     t = np.concatenate([[0.0], np.cumsum(np.diff(s) / (0.5 * (v[1:] + v[:-1])))])
 
-    stamps = _rate_stamps(int(np.floor(t[-1] * rate_hz)) + 1, rate_hz)
+    stamps = _rate_stamps(int(np.floor(t[-1] * style.rate_hz)) + 1, style.rate_hz)
     tq = stamps / 1e9
     sq = np.interp(tq, t, s)
     yq = np.interp(sq, s, yaw)
@@ -538,4 +597,39 @@ def procedural_road_network(
     poses[:, 0, 1] = -poses[:, 1, 0]
     poses[:, 0, 3] = np.interp(sq, s, xy[:, 0])
     poses[:, 1, 3] = np.interp(sq, s, xy[:, 1])
-    return Trajectory(stamps, poses, name or f"procedural_{seed}")
+    return Trajectory(stamps, poses, name)
+
+
+def procedural_road_network(
+    seed: int,
+    *,
+    size: float = 400.0,
+    length: float = 3000.0,
+    block_m: float = 100.0,
+    curved_fraction: float = 0.3,
+    speed_range_mps: tuple[float, float] = (8.0, 12.0),
+    corner_m: float = 15.0,
+    min_turn_radius_m: float = 12.0,
+    rate_hz: float = 10.0,
+    name: str | None = None,
+) -> Trajectory:
+    """A drive over a procedural street grid (``size`` metres square) with revisits.
+
+    Streets form a jittered grid of ``block_m`` blocks; ``curved_fraction`` of them bow sideways
+    (:func:`street_grid`). The route is a random walk without U-turns that runs at least
+    ``length`` metres and drives some street twice in the same direction and some street in the
+    opposite direction, driven as :func:`route_drive` says. Deterministic from ``seed``.
+    """
+    if size < 2 * block_m or length <= 0 or block_m <= 0:
+        raise ConfigError(
+            f"procedural road network needs size >= 2 * block_m and length > 0 "
+            f"(got size={size}, block_m={block_m}, length={length})"
+        )
+    style = DriveStyle(speed_range_mps, corner_m, min_turn_radius_m, rate_hz)
+    v_lo, v_hi = speed_range_mps
+    if not 0 < v_lo <= v_hi:
+        raise ConfigError(f"speed_range_mps must be 0 < low <= high, got {speed_range_mps}")
+    rng = np.random.default_rng(seed)
+    grid = street_grid(rng, size=size, block_m=block_m, curved_fraction=curved_fraction)
+    route = _grid_walk(rng, grid.nodes, grid.bows, length)
+    return route_drive(grid, route, rng, style, name or f"procedural_{seed}")

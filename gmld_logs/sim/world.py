@@ -110,7 +110,8 @@ def _resample(line: F64, step: float) -> tuple[F64, F64]:
 class _Roads:
     """Road centre lines resampled densely, with nearest-point queries."""
 
-    def __init__(self, roads: list[F64], step: float = 0.5) -> None:
+    def __init__(self, roads: list[F64], step: float = 0.5, angle: float | None = None) -> None:
+        """``angle``: the dominant road direction (radians), measured from the lines when None."""
         parts = [_resample(np.asarray(r, dtype=np.float64)[:, :2], step) for r in roads]
         self.points = np.vstack([p for p, _ in parts])
         tangents = np.vstack([t for _, t in parts])
@@ -124,6 +125,8 @@ class _Roads:
         w = np.hypot(seg[:, 0], seg[:, 1])
         c, s = float(np.sum(w * np.cos(phi2))), float(np.sum(w * np.sin(phi2)))
         self.angle = 0.5 * math.atan2(s, c) if math.hypot(c, s) > 1e-6 * w.sum() else 0.0
+        if angle is not None:
+            self.angle = angle
 
     def query(self, xy: F64) -> tuple[F64, F64, F64]:
         """(distance to the nearest road, nearest centre point (n, 2), unit tangent there)."""
@@ -371,6 +374,16 @@ class _Mesh:
             if len(tris) % len(refl_scale):
                 raise ValueError("refl_scale needs the same triangle count per object")
             refl *= np.repeat(refl_scale, len(tris) // len(refl_scale)).astype(np.float32)
+        self.refl.append(refl)
+
+    def add_labelled(self, verts: F64, tris: I64, labels: NDArray[np.uint8], refl: F32) -> None:
+        """Append a finished part that carries its own per-triangle labels and reflectance."""
+        if len(tris) == 0:
+            return
+        self.verts.append(verts)
+        self.tris.append(tris + self.count)
+        self.count += len(verts)
+        self.labels.append(labels)
         self.refl.append(refl)
 
     def arrays(self) -> tuple[F32, NDArray[np.int32], NDArray[np.uint8], F32]:
@@ -967,6 +980,15 @@ _BUILDERS = {
 # --------------------------------------------------------------------------- ground
 
 
+def grid_triangles(ny: int, nx: int) -> I64:
+    """Triangles of a row-major ``ny`` x ``nx`` vertex grid: first every cell's lower triangle
+    (split along its (0,0)-(1,1) diagonal, as ``_GroundGrid.interpolate`` assumes), then every
+    upper one, cells in row-major order."""
+    v00 = (np.arange(ny - 1)[:, None] * nx + np.arange(nx - 1)[None, :]).ravel()
+    v10, v01, v11 = v00 + 1, v00 + nx, v00 + nx + 1
+    return np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
+
+
 def _ground(ctx: _Ctx) -> _GroundGrid:
     """Height-field grid mesh over the area; road triangles get their own label."""
     res = GROUND_RES
@@ -982,9 +1004,7 @@ def _ground(ctx: _Ctx) -> _GroundGrid:
         h = h + 2.0 * ctx.spec.noise_amp * noise * ctx.terrain.offroad(dist)
     ny, nx = gi.shape
     verts = np.column_stack([xy, h])
-    v00 = (np.arange(ny - 1)[:, None] * nx + np.arange(nx - 1)[None, :]).ravel()
-    v10, v01, v11 = v00 + 1, v00 + nx, v00 + nx + 1
-    tris = np.concatenate([np.stack([v00, v10, v11], 1), np.stack([v00, v11, v01], 1)])
+    tris = grid_triangles(ny, nx)
     centroid = verts[tris].mean(axis=1)[:, :2]
     is_road = ctx.roads.distance(centroid) < ctx.spec.half_width
     variation = 0.85 + 0.3 * _hash_uniform(ctx.seed, 98, tris[:, :2].astype(np.int64), 1)[:, 0]
@@ -1063,7 +1083,27 @@ def build_world(
     grid = _ground(ctx)
     _BUILDERS[kind](ctx)
     ctx.boxes.flush(ctx.mesh)
-    verts, tris, labels, refl = ctx.mesh.arrays()
+    return assemble_world(
+        kind, seed, aliasing, ctx.mesh, grid, net, spec.half_width, ctx.counts, start
+    )
+
+
+def assemble_world(
+    kind: str,
+    seed: int,
+    aliasing: bool,
+    mesh: _Mesh,
+    grid: _GroundGrid,
+    roads: _Roads,
+    road_half_width: float,
+    counts: dict[str, int],
+    start: float,
+) -> World:
+    """The ``World`` of a finished mesh (ground included) with its ray-casting scene;
+    ``start`` is the ``time.perf_counter()`` at which building began."""
+    import time
+
+    verts, tris, labels, refl = mesh.arrays()
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(
         o3d.core.Tensor.from_numpy(verts), o3d.core.Tensor.from_numpy(tris.astype(np.uint32))
@@ -1080,9 +1120,9 @@ def build_world(
         reflectance=refl,
         scene=scene,
         bounds=bounds,
-        road_half_width=spec.half_width,
-        counts=dict(ctx.counts),
+        road_half_width=road_half_width,
+        counts=dict(counts),
         build_seconds=time.perf_counter() - start,
         _grid=grid,
-        _roads=net,
+        _roads=roads,
     )
