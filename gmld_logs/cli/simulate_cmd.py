@@ -14,12 +14,36 @@ from gmld_logs.cli.progress import progress_bar
 
 def simulate(
     out: Annotated[Path, typer.Option("--out", "-o", help="New directory for logs and truth.")],
-    world: Annotated[str, typer.Option(help="urban, suburban, forest, campus, arcade.")] = "urban",
+    world: Annotated[
+        str, typer.Option(help="urban, suburban, forest, campus, arcade or lattice.")
+    ] = "urban",
     aliasing: Annotated[bool, typer.Option(help="Repeat identical blocks along roads.")] = False,
+    lattice_templates: Annotated[
+        int, typer.Option(help="--world lattice: blocks copy 1-3 templates (2: checkerboard).")
+    ] = 2,
+    lattice_terrain: Annotated[
+        bool, typer.Option(help="--world lattice: add a smooth terrain that does not repeat.")
+    ] = False,
+    lattice_landmarks: Annotated[
+        int, typer.Option(help="--world lattice: unique objects beside the driven streets.")
+    ] = 0,
     trajectory: Annotated[
         str, typer.Option(help="kitti00, procedural, or a TUM/KITTI pose file.")
     ] = "kitti00",
+    procedural_length: Annotated[
+        float, typer.Option(help="Procedural drive length (m; for crossing: all sessions).")
+    ] = 3000.0,
     sessions: Annotated[int, typer.Option(help="Number of overlapping sessions.")] = 4,
+    layout: Annotated[
+        str, typer.Option(help="chain (overlapping neighbours) or crossing (meet at crossings).")
+    ] = "chain",
+    overlap: Annotated[float, typer.Option(help="chain: metres of road neighbours share.")] = 80.0,
+    reverse: Annotated[
+        str, typer.Option(help="chain: sessions driven backwards: some, alternate or none.")
+    ] = "some",
+    disjoint_sessions: Annotated[
+        int, typer.Option(help="--world lattice: further sessions far away, overlapping none.")
+    ] = 0,
     sensor: Annotated[str, typer.Option(help="hdl64, os0_64, os0_128, os1_64 or vlp16.")] = "hdl64",
     fmt: Annotated[
         str, typer.Option("--format", help="mcap, ros2-sqlite3, ros2-mcap or ros1.")
@@ -56,6 +80,10 @@ def simulate(
 
     Example: gmld simulate --world urban --trajectory kitti00 --sessions 4 --sensor hdl64
     --format mcap -o sim
+
+    A city of repeated blocks with a fourth session far away: gmld simulate --world lattice
+    --trajectory procedural --procedural-length 300 --sessions 3 --overlap 40
+    --disjoint-sessions 1 --max-keyframes 80 -o sim
     """
     from pydantic import ValidationError
 
@@ -68,8 +96,16 @@ def simulate(
         options = SimulateOptions(
             world=world,
             aliasing=aliasing,
+            lattice_templates=lattice_templates,
+            lattice_terrain=lattice_terrain,
+            lattice_landmarks=lattice_landmarks,
             trajectory=trajectory,
+            procedural_length_m=procedural_length,
             sessions=sessions,
+            layout=layout,
+            overlap_m=overlap,
+            reverse=reverse,
+            disjoint_sessions=disjoint_sessions,
             sensor=sensor,
             format=fmt,
             seed=seed,

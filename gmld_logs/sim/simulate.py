@@ -10,6 +10,7 @@ world frame at every cloud stamp) and ``ground_truth/<session>.tum``, plus ``sim
 from __future__ import annotations
 
 import json
+import math
 import os
 import shutil
 from collections.abc import Callable
@@ -33,10 +34,22 @@ from gmld_logs.geometry.voxel import voxel_downsample
 from gmld_logs.io.log_writer import LogWriter
 from gmld_logs.io.messages import odometry_message, tf_message, transform_stamped
 from gmld_logs.io.pointcloud2 import encode_pointcloud2
+from gmld_logs.sim.lattice import BLOCK_M as LATTICE_BLOCK_M
+from gmld_logs.sim.lattice import MAX_TEMPLATES, build_lattice_world
+from gmld_logs.sim.lattice import period_m as lattice_period_m
+from gmld_logs.sim.layouts import (
+    DISJOINT_CLEARANCE_M,
+    SessionLayout,
+    add_disjoint,
+    chain_layout,
+    crossing_layout,
+    grid_source,
+)
 from gmld_logs.sim.odometry import DriftModel, simulate_odometry
 from gmld_logs.sim.sensors import LidarSensor
-from gmld_logs.sim.sessions import SessionPlan, session_overlaps, split_sessions
+from gmld_logs.sim.sessions import SessionPlan, session_overlaps
 from gmld_logs.sim.trajectory import (
+    DriveStyle,
     Trajectory,
     load_kitti_poses,
     load_pose_file,
@@ -44,6 +57,7 @@ from gmld_logs.sim.trajectory import (
     resample_by_distance,
     resample_by_time,
     road_polylines,
+    street_grid,
 )
 from gmld_logs.sim.world import World, build_world
 
@@ -59,8 +73,36 @@ class SimulateOptions(BaseModel):
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
-    world: Literal["urban", "suburban", "forest", "campus", "arcade"] = "urban"
+    world: Literal["urban", "suburban", "forest", "campus", "arcade", "lattice"] = "urban"
     aliasing: bool = Field(False, description="Repeated identical blocks along the roads.")
+    lattice_templates: int = Field(
+        2,
+        ge=1,
+        le=MAX_TEMPLATES,
+        description="--world lattice: blocks are exact copies of this many templates "
+        "(2: a checkerboard).",
+    )
+    lattice_terrain: bool = Field(
+        False, description="--world lattice: a smooth terrain that does not repeat."
+    )
+    lattice_landmarks: int = Field(
+        0, ge=0, description="--world lattice: unique objects beside the driven streets."
+    )
+    layout: Literal["chain", "crossing"] = Field(
+        "chain",
+        description="chain: sessions cut from one drive, overlapping their neighbours; "
+        "crossing: each session crosses the one before at a crossing, no street shared.",
+    )
+    reverse: Literal["some", "alternate", "none"] = Field(
+        "some",
+        description="chain: at least one session driven backwards, every odd one, or none.",
+    )
+    disjoint_sessions: int = Field(
+        0,
+        ge=0,
+        description="--world lattice: further sessions a whole number of template periods "
+        "away that overlap no other session.",
+    )
     trajectory: str = Field("kitti00", description="kitti00, procedural, or a TUM/KITTI file.")
     sessions: int = Field(4, ge=1)
     sensor: Literal["hdl64", "os0_64", "os0_128", "os1_64", "vlp16"] = "hdl64"
@@ -75,7 +117,12 @@ class SimulateOptions(BaseModel):
         description="Voxel-average clouds before writing (smaller logs; not with organized).",
     )
     max_keyframes: int | None = Field(None, gt=1, description="Cap per session (small demos).")
-    procedural_length_m: float = Field(3000.0, gt=100)
+    procedural_length_m: float = Field(
+        3000.0,
+        gt=100,
+        description="Procedural drive length (at least; on a lattice or with crossing sessions "
+        "exactly, shared among the sessions for crossing).",
+    )
     sensor_height_m: float = Field(1.73, gt=0)
     sensor_tilt_deg: float = Field(
         0.0,
@@ -143,8 +190,115 @@ _WALKED: dict[str, Any] = {
 _PROCEDURAL_LAYOUT: dict[str, dict[str, Any]] = {"campus": _WALKED, "arcade": _WALKED}
 
 
+def check_options(options: SimulateOptions) -> None:
+    """Raise :class:`ConfigError` for options that exclude each other."""
+    pairs = (
+        (options.organized and options.sweeps > 1,
+         "--organized and --sweeps above 1 exclude each other: accumulated sweeps have no rows"),
+        (options.organized and options.voxel_m is not None,
+         "--organized and --voxel exclude each other: a voxelised cloud has no rows"),
+        (options.world == "lattice" and options.trajectory != "procedural",
+         "--world lattice drives its own street grid: pass --trajectory procedural"),
+        (options.layout == "crossing" and options.trajectory != "procedural",
+         "--layout crossing lays routes on the procedural street grid: pass --trajectory "
+         "procedural"),
+        (options.world == "lattice" and options.aliasing,
+         "--aliasing is for the road worlds; --world lattice repeats its blocks already "
+         "(see --lattice-templates)"),
+        (options.layout == "crossing" and options.reverse != "some",
+         "--reverse is for --layout chain; crossing sessions take random directions"),
+        (options.disjoint_sessions > 0 and options.world != "lattice",
+         "--disjoint-sessions needs --world lattice (a world that repeats)"),
+    )  # fmt: skip
+    for bad, message in pairs:
+        if bad:
+            raise ConfigError(message)
+    lattice_only = {
+        "lattice_templates": "--lattice-templates",
+        "lattice_terrain": "--lattice-terrain",
+        "lattice_landmarks": "--lattice-landmarks",
+    }
+    defaults = SimulateOptions()
+    for name, flag in lattice_only.items():
+        if options.world != "lattice" and getattr(options, name) != getattr(defaults, name):
+            raise ConfigError(f"{flag} needs --world lattice")
+
+
+def _grid_layout(options: SimulateOptions) -> SessionLayout:
+    """Sessions on a street grid: the lattice's, or a procedural one for a road world (jittered,
+    some streets bowed; roads and objects only where the sessions drive)."""
+    lattice = options.world == "lattice"
+    walked = _PROCEDURAL_LAYOUT.get(options.world, {})
+    block = LATTICE_BLOCK_M if lattice else float(walked.get("block_m", 100.0))
+    style = DriveStyle(**{k: v for k, v in walked.items() if k not in ("size", "block_m")})
+    # room for every route from the centre (an even number of blocks: nodes on whole blocks)
+    streets = math.ceil(options.procedural_length_m / block) + 2 * options.sessions + 2
+    grid = street_grid(
+        np.random.default_rng([options.seed, 23]),
+        size=2 * streets * block,
+        block_m=block,
+        curved_fraction=0.0 if lattice else 0.3,
+        node_jitter=0.0 if lattice else 0.05,
+    )
+    name = f"{options.world}_{options.layout}_{options.seed}"
+    if options.layout == "crossing":
+        out = crossing_layout(
+            grid,
+            options.sessions,
+            options.seed,
+            options.procedural_length_m / options.sessions,
+            style,
+            name=name,
+        )
+    else:
+        rng = np.random.default_rng([options.seed, 20])
+        source = grid_source(grid, rng, options.procedural_length_m, style, name)
+        out = chain_layout(
+            source, options.sessions, options.seed, overlap_m=options.overlap_m,
+            reverse=options.reverse,
+        )  # fmt: skip
+    return add_disjoint(
+        out,
+        grid,
+        options.disjoint_sessions,
+        options.seed,
+        style,
+        period_m=lattice_period_m(options.lattice_templates),
+    )
+
+
+def session_layout(options: SimulateOptions) -> SessionLayout:
+    """The sessions of ``options`` and the drive they come from."""
+    if options.world == "lattice" or options.layout == "crossing":
+        check_options(options)
+        return _grid_layout(options)
+    return chain_layout(
+        source_trajectory(options),
+        options.sessions,
+        options.seed,
+        overlap_m=options.overlap_m,
+        reverse=options.reverse,
+    )
+
+
+def simulation_world(options: SimulateOptions, layout: SessionLayout) -> World:
+    """The world the sessions drive through (deterministic, the same in every worker)."""
+    if options.world == "lattice":
+        return build_lattice_world(
+            options.seed,
+            [p.trajectory.positions for p in layout.plans],
+            templates=options.lattice_templates,
+            terrain=options.lattice_terrain,
+            landmarks=options.lattice_landmarks,
+        )
+    roads = [line for k in range(len(layout.pieces)) for line in road_polylines(layout.piece(k))]
+    return build_world(options.world, roads, options.seed, aliasing=options.aliasing)
+
+
 def source_trajectory(options: SimulateOptions) -> Trajectory:
-    """The drive that the sessions are cut from."""
+    """The drive that the sessions are cut from (every separate drive, one after another)."""
+    if options.world == "lattice" or options.layout == "crossing":
+        return session_layout(options).source
     if options.trajectory == "procedural":
         layout = _PROCEDURAL_LAYOUT.get(options.world, {})
         return procedural_road_network(options.seed, length=options.procedural_length_m, **layout)
@@ -264,11 +418,9 @@ def _write_session(
     from gmld_logs.sim.lidar import scan
     from gmld_logs.sim.sensors import SENSORS
 
-    source = source_trajectory(options)
-    world = build_world(
-        options.world, road_polylines(source), options.seed, aliasing=options.aliasing
-    )
-    plan = _plans(options, source)[index]
+    layout = session_layout(options)
+    world = simulation_world(options, layout)
+    plan = layout.plans[index]
     traj = session_poses(plan, options)
     T_base_sensor = sensor_extrinsic(options.sensor_height_m)
     T_world_base = tilted(
@@ -376,10 +528,6 @@ def _accumulated(
     return np.concatenate(xyz), np.concatenate(intensity)
 
 
-def _plans(options: SimulateOptions, source: Trajectory) -> list[SessionPlan]:
-    return split_sessions(source, options.sessions, options.seed, overlap_m=options.overlap_m)
-
-
 def simulate(
     options: SimulateOptions, out: Path, progress: Callable[[int, int], None] | None = None
 ) -> list[SessionOutput]:
@@ -388,22 +536,15 @@ def simulate(
     Everything is written into a hidden sibling directory first and renamed onto ``out`` at the
     end, so an interrupted simulation leaves nothing that looks complete.
     """
-    if options.organized and options.sweeps > 1:
-        raise ConfigError(
-            "--organized and --sweeps above 1 exclude each other: accumulated sweeps have no rows"
-        )
-    if options.organized and options.voxel_m is not None:
-        raise ConfigError(
-            "--organized and --voxel exclude each other: a voxelised cloud has no rows"
-        )
+    check_options(options)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise OutputError(f"{out}: exists and is not empty; choose a new output directory")
-    source = source_trajectory(options)
+    layout = session_layout(options)
     final, out = out, out.with_name(f".{out.name}.partial-{os.getpid()}")
     shutil.rmtree(out, ignore_errors=True)
     out.mkdir(parents=True)
     try:
-        results = _simulate_into(options, out, source, progress)
+        results = _simulate_into(options, out, layout, progress)
     except BaseException:
         shutil.rmtree(out, ignore_errors=True)
         raise
@@ -416,10 +557,10 @@ def simulate(
 def _simulate_into(
     options: SimulateOptions,
     out: Path,
-    source: Trajectory,
+    layout: SessionLayout,
     progress: Callable[[int, int], None] | None,
 ) -> list[SessionOutput]:
-    plans = _plans(options, source)
+    plans = layout.plans
     total = sum(len(session_poses(p, options).stamps_ns) for p in plans)
     tasks = list(range(len(plans)))
     results: list[tuple[SessionOutput, dict[str, Any]]] = []
@@ -433,7 +574,7 @@ def _simulate_into(
     else:
         results = _run_parallel(options, out, tasks, total, progress)
     _write_truth(out, [r[1] for r in results])
-    _write_manifest(out, options, source, plans, [r[0] for r in results], results[0][1])
+    _write_manifest(out, options, layout, [r[0] for r in results], results[0][1])
     return [r[0] for r in results]
 
 
@@ -509,19 +650,22 @@ def _atomic_text(path: Path, text: str) -> None:
 def _write_manifest(
     out: Path,
     options: SimulateOptions,
-    source: Trajectory,
-    plans: list[SessionPlan],
+    layout: SessionLayout,
     outputs: list[SessionOutput],
     truth: dict[str, Any],
 ) -> None:
+    plans = layout.plans
     overlaps = session_overlaps(plans, radius_m=5.0)
+    written = [replace(p, trajectory=session_poses(p, options)) for p in plans]
+    source = layout.source
     manifest = {
         "seed": options.seed,
         "options": json.loads(options.model_dump_json()),
         "source_trajectory": {
             "name": source.name,
             "poses": len(source.stamps_ns),
-            "length_m": float(source.length_m),
+            "length_m": float(sum(layout.piece(k).length_m for k in range(len(layout.pieces)))),
+            "drives": len(layout.pieces),
         },
         "sessions": [
             {
@@ -532,13 +676,28 @@ def _write_manifest(
                 "length_m": o.length_m,
                 "reversed": p.reversed,
                 "lateral_offset_m": p.lateral_offset_m,
+                "disjoint": p.name in layout.disjoint,
             }
             for o, p in zip(outputs, plans, strict=True)
         ],
         "overlap_poses_within_5m": overlaps.tolist(),
+        "overlap_keyframes_within_5m": session_overlaps(written, radius_m=5.0).tolist(),
+        "layout": {
+            "kind": options.layout,
+            "disjoint_sessions": list(layout.disjoint),
+            "disjoint_offsets_m": list(layout.disjoint_offsets_m),
+            "disjoint_clearance_m": DISJOINT_CLEARANCE_M if layout.disjoint else None,
+        },
         "world": truth["world_stats"],
         "frames": {"odom": ODOM_FRAME, "base": BASE_FRAME, "sensor": SENSOR_FRAME},
         "topics": {"points": POINTS_TOPIC, "odometry": ODOM_TOPIC, "tf_static": "/tf_static"},
         "versions": package_versions(),
     }
+    if options.world == "lattice":
+        manifest["lattice"] = {
+            "block_m": LATTICE_BLOCK_M,
+            "templates": options.lattice_templates,
+            "period_m": lattice_period_m(options.lattice_templates),
+            "template_of_block": "(i + (templates - 1) * j) mod templates",
+        }
     _atomic_text(out / "simulation.json", json.dumps(manifest, indent=2) + "\n")
