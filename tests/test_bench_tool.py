@@ -114,3 +114,57 @@ def test_write_report_replaces_only_its_section(bench: ModuleType) -> None:
     second = bench.DOC.read_text()
     assert second.count(bench.BEGIN) == 1 and "hand-written" in second
     assert bench.write_report(check=True) == 0
+
+
+def test_lattice_cases_pair_dev_and_test_seeds_and_lay_out_as_titled(
+    bench: ModuleType, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Each lattice case's simulate command parses (through the CLI, simulation stubbed out),
+    and its sessions overlap in a chain or cross, with the disjoint one overlapping none."""
+    import numpy as np
+
+    import gmld_logs.sim.simulate as sim
+    from gmld_logs.cli.main import main
+    from gmld_logs.sim.sessions import overlap_graph_connected, session_overlaps
+
+    seen: list[sim.SimulateOptions] = []
+
+    def record(options: sim.SimulateOptions, out: Path, progress: object = None) -> list[object]:
+        seen.append(options)
+        return []
+
+    monkeypatch.setattr(sim, "simulate", record)
+    lattice = {n: c for n, c in bench.CASES.items() if n.startswith("lattice-")}
+    assert {n.rsplit("-", 1)[1] for n in lattice} == {"dev", "test"}
+    seeds = {}
+    for name, case in lattice.items():
+        (args,) = case.simulate
+        assert main(["simulate", *args]) == 0
+        options = seen[-1]
+        dev = name.endswith("-dev")
+        assert (400 <= options.seed < 410) if dev else (500 <= options.seed < 510)
+        assert ("DEV" in case.title) == dev and f"seed {options.seed}" in case.title
+        seeds[name] = options.seed
+        out = args[args.index("-o") + 1]
+        assert case.truth == f"{out}/ground_truth/ground_truth.parquet"
+        layout = sim.session_layout(options)
+        assert len(case.logs) == len(layout.plans) == options.sessions + 1
+        assert options.max_keyframes is not None and options.max_keyframes <= 80
+        main_plans = layout.plans[:-1]
+        near = session_overlaps(layout.plans, radius_m=5.0)
+        assert overlap_graph_connected(near[:-1, :-1]), name
+        np.fill_diagonal(near, 0)
+        assert near[-1].sum() == near[:, -1].sum() == 0, name
+        if options.layout == "chain":
+            assert any(p.reversed for p in main_plans)
+    assert len(set(seeds.values())) == len(seeds)
+    for name, case in lattice.items():  # a dev case and its test twin: only seed, output differ
+        if name.endswith("-dev"):
+            twin = lattice[name.removesuffix("-dev") + "-test"]
+            assert _without_seed_and_output(case) == _without_seed_and_output(twin)
+
+
+def _without_seed_and_output(case: object) -> list[str]:
+    (args,) = case.simulate  # type: ignore[attr-defined]
+    skip = {args.index("--seed"), args.index("--seed") + 1, args.index("-o"), args.index("-o") + 1}
+    return [a for k, a in enumerate(args) if k not in skip]

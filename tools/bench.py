@@ -74,6 +74,53 @@ def _sessions(root: str, n: int) -> tuple[str, ...]:
     return tuple(f"{root}/session_{k}.mcap" for k in range(n))
 
 
+def _lattice_cases() -> tuple[Case, ...]:
+    """Lattice worlds (blocks that repeat exactly) with one disjoint session that overlaps no
+    other: each layout on a development seed (4xx, to tune on) and a test seed (5xx, kept for
+    the final figures)."""
+    common = ("--world", "lattice", "--trajectory", "procedural", "--disjoint-sessions", "1")
+    chain = ("--sessions", "3", "--procedural-length", "300", "--overlap", "40")
+    layouts = {  # name: (title, simulate arguments, sessions incl. the disjoint one, seed - 400)
+        "lattice-chain": ("3 chained sessions, 2 templates (checkerboard)", chain, 4, 0),
+        "lattice-crossing": (
+            "3 sessions that cross at right angles and share no street, 2 templates",
+            ("--layout", "crossing", "--sessions", "3", "--procedural-length", "450"),
+            4,
+            1,
+        ),
+        "lattice-reversed": (
+            "4 chained sessions, every other one driven backwards, 2 templates",
+            ("--sessions", "4", "--procedural-length", "360", "--overlap", "40",
+             "--reverse", "alternate"),
+            5,
+            2,
+        ),
+        "lattice-one-template": ("3 chained sessions, every block alike", (*chain,
+            "--lattice-templates", "1"), 4, 3),
+        "lattice-three-templates": ("3 chained sessions, 3 templates", (*chain,
+            "--lattice-templates", "3"), 4, 4),
+    }  # fmt: skip
+    cases = []
+    for name, (what, args, n, k) in layouts.items():
+        for variant, seed in (("dev", 400 + k), ("test", 500 + k)):
+            root = f"data/bench/{name}-{variant}"
+            use = {"dev": "for development", "test": "kept for the final figures"}[variant]
+            cases.append(
+                Case(
+                    f"{name}-{variant}",
+                    f"Lattice world, {what}, + 1 disjoint session far away "
+                    f"({variant.upper()} seed {seed}, {use})",
+                    _sessions(root, n),
+                    f"{root}/ground_truth/ground_truth.parquet",
+                    "pipelines/bench/small.yaml",
+                    simulate=(
+                        (*common, *args, "--max-keyframes", "80", "--seed", str(seed), "-o", root),
+                    ),
+                )
+            )
+    return tuple(cases)
+
+
 BALM = "../shared/data/balm_realworld"
 KITTI = "data/bench/kitti00-urban"
 ALIAS = "data/bench/aliasing"
@@ -185,6 +232,7 @@ CASES: dict[str, Case] = {
                 ("data/bench/disjoint/urban.mcap", "../disjoint-b/session_0.mcap"),
             ),
         ),
+        *_lattice_cases(),
     )
 }  # fmt: skip
 
