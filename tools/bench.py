@@ -556,7 +556,7 @@ def table_ablations(runs: Sequence[Run]) -> list[str]:
     return lines
 
 
-STAGES = ("ingest", "describe", "candidates", "verify", "optimize", "export")
+STAGES = ("ingest", "describe", "candidates", "verify", "consistency", "optimize", "export")
 
 
 def table_time(runs: Sequence[Run]) -> list[str]:
@@ -584,15 +584,60 @@ SELECTION_RULES = ("gmld", "scan_context", "both")
 
 
 def verification_reasons(runs: Sequence[Run]) -> list[str]:
+    """Every candidate's final reason, read from the merge's ``verification.parquet``."""
     reasons = REASONS
     lines = [
         "| case | candidates | " + " | ".join(reasons) + " |",
         "|---|---|" + "---|" * len(reasons),
     ]
     for r in runs:
-        counts = [r.merge.get("verify", f"reason/{x}") for x in reasons]
-        total = sum(c for c in counts if c is not None)
-        lines.append(f"| {r.label} | {total:.0f} | " + " | ".join(fmt(c, 0) for c in counts) + " |")
+        path = RUNS / r.case.name / "verification.parquet"
+        if not path.is_file():
+            lines.append(f"| {r.label} | 0 | " + " | ".join("-" for _ in reasons) + " |")
+            continue
+        got = dict(pl.read_parquet(path, columns=["reason"])["reason"].value_counts().iter_rows())
+        counts = [got.get(x, 0) for x in reasons]
+        lines.append(f"| {r.label} | {sum(counts)} | " + " | ".join(str(c) for c in counts) + " |")
+    return lines
+
+
+def _summary(r: Run) -> pl.DataFrame | None:
+    path = RUNS / r.case.name / "session_summary.parquet"
+    return pl.read_parquet(path) if path.is_file() else None
+
+
+def table_correctness(runs: Sequence[Run]) -> list[str]:
+    """Whether each merge joined the right places: wrong loop closures, sessions, stitching."""
+    lines = [
+        "| case | sessions connected / ambiguous / with no true overlap | loop closures used "
+        "(wrong) | rejected by the back end (wrong) | session pairs merged (wrongly) "
+        "| sessions linked without a true overlap | stitching TE median / p95 (m) "
+        "| stitching RE median / p95 (deg) | largest odometry bend (m / deg), sessions flagged |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in runs:
+        summary = _summary(r)
+        if summary is None:
+            continue
+        ambiguous = int((summary["state"] == "ambiguous").sum())
+        connected = int(summary["connected"].sum())
+        alone = r.ev.sessions("eval", "session_overlaps_in_truth")
+        no_overlap = sum(1 for v in alone.values() if v < 0.5) if alone else None
+        ev = r.ev.get
+        bend = f"{summary['bend_t_max'].max():.3f} / {summary['bend_r_max'].max():.3f}"
+        used, wrong = fmt(ev("eval", "loop_closures"), 0), fmt(ev("eval", "loop_closures_wrong"), 0)
+        lines.append(
+            f"| {r.label} | {connected} / {ambiguous} / {fmt(no_overlap, 0)} of {summary.height} "
+            f"| {used} ({wrong}) "
+            f"| {fmt(ev('eval', 'loop_closures_rejected'), 0)} "
+            f"({fmt(ev('eval', 'loop_closures_wrong_rejected'), 0)}) "
+            f"| {fmt(ev('eval', 'session_pairs_merged'), 0)} "
+            f"({fmt(ev('eval', 'session_pairs_merged_wrongly'), 0)}) "
+            f"| {fmt(ev('eval', 'sessions_linked_without_overlap'), 0)} "
+            f"| {fmt(ev('eval', 'stitching_te_median'))} / {fmt(ev('eval', 'stitching_te_p95'))} "
+            f"| {fmt(ev('eval', 'stitching_re_median'))} / {fmt(ev('eval', 'stitching_re_p95'))} "
+            f"| {bend}, {int(summary['bent'].sum())} |"
+        )
     return lines
 
 
@@ -658,6 +703,22 @@ def report() -> str:
         return "\n".join([*out, END])
     out += ["Cases:", ""] + [f"- `{r.label}`: {r.case.title}" for r in runs] + [""]
     out += ["### Where each figure comes from", "", *provenance(runs), ""]
+    out += [
+        "### Did the merge join the right places?",
+        "",
+        *table_correctness(runs),
+        "",
+        produced_by(runs),
+        "",
+        "A loop closure is wrong when its relative pose is off the truth by more than 1 m or "
+        "2 deg (or its keyframes are more than 5 m apart). A session pair is merged wrongly when "
+        "the merged relative pose of its sessions is off the truth by more than 1 m or 2 deg "
+        "(95th percentile over their keyframe pairs). The stitching error is that error at "
+        "keyframe pairs of different sessions that lie within 5 m of each other in the truth, "
+        "over the merged pairs. Ambiguous sessions had competing placements and were left "
+        "unmerged (`session_summary.parquet`).",
+        "",
+    ]
     out += [
         "### Table I shape: merged-map ATE RMSE (m), one rigid alignment of all connected sessions",
         "",
