@@ -71,7 +71,7 @@ merge:
     enabled: true  # Check loop closures across sessions (else every pair's largest consistent set is accepted as it is).
     hypotheses: 3  # Consistent sets (placements) kept per session pair.
     min_support: 2  # Loop closures a placement needs to be chosen.
-    ambiguity_ratio: 2.0  # A session is placed only when the loop closures that place it exceed those of its best competing placement this many times; else it is left unmerged as ambiguous.
+    ambiguity_ratio: 3.0  # A session is placed only when the loop closures that place it exceed those of its best competing placement this many times; else it is left unmerged as ambiguous.
     representatives: 4  # Loop closures of each placement tried in a cycle test.
     quantile: 0.99  # Chi-square quantile of cycle tests.
     max_search_steps: 20000  # Branch-and-bound steps of the joint selection.

@@ -65,7 +65,7 @@ class SessionConsistencyConfig(BaseModel):
     )
     min_support: int = Field(2, ge=1, description="Loop closures a placement needs to be chosen.")
     ambiguity_ratio: float = Field(
-        2.0,
+        3.0,
         ge=1.0,
         description="A session is placed only when the loop closures that place it exceed "
         "those of its best competing placement this many times; else it is left unmerged as "
