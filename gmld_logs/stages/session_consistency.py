@@ -42,6 +42,7 @@ from gmld_logs.tables import check_table, matrices_from_column, transforms_colum
 
 F64 = NDArray[np.float64]
 I64 = NDArray[np.int64]
+Pair = tuple[str, str]
 
 #: Reasons for loop closures this stage turns away (``verification.reason``).
 AMBIGUOUS = "ambiguous"
@@ -408,6 +409,50 @@ def _session_verdict(session: str, allowed: Sequence[int], test: _CycleTest) -> 
     return SessionVerdict(session, "placed", weight(top), competitor)
 
 
+def _aliased_sessions(
+    hyps: Sequence[Hypothesis], test: _CycleTest, cfg: SessionConsistencyConfig
+) -> set[str]:
+    """Sessions of a contested pair: two placements of the pair that disagree, the second
+    with at least ``min_support`` loop closures and more than ``1 / ambiguity_ratio`` of the
+    first's (whether or not the ambiguity check refused a session over it)."""
+    by_pair: dict[Pair, list[int]] = {}
+    for k, h in enumerate(hyps):
+        if h.support >= cfg.min_support:
+            by_pair.setdefault(h.pair, []).append(k)
+    out: set[str] = set()
+    for pair, members in by_pair.items():
+        top, *rest = sorted(members, key=lambda k: -hyps[k].support)
+        for g in rest:
+            strong = hyps[top].support < cfg.ambiguity_ratio * hyps[g].support
+            cycle = [_Step(top, hyps[top].session_a), _Step(g, hyps[g].session_b)]
+            if strong and not test.consistent(cycle):
+                out.update(pair)
+    return out
+
+
+def _without_unconfirmed_bridges(
+    chosen: set[int], hyps: Sequence[Hypothesis], aliased: set[str]
+) -> set[int]:
+    """The chosen placements less those that touch an aliased session and that no consistent
+    cycle confirms (bridges of the chosen graph): where a pair nearby has two strong placements,
+    a placement that nothing else confirms may be one of the look-alikes too."""
+    kept = set(chosen)
+    while True:
+        graph = _Graph(hyps, kept)
+        drop = set()
+        for h in kept:
+            if not aliased & set(hyps[h].pair):
+                continue
+            graph.remove(h)
+            a, b = hyps[h].pair
+            if graph.path(a, b) is None:  # a bridge: nothing but h relates a and b
+                drop.add(h)
+            graph.add(h)
+        if not drop:
+            return kept
+        kept -= drop
+
+
 def select_placements(
     hyps: Sequence[Hypothesis],
     odometry: Mapping[str, SessionOdometry],
@@ -439,14 +484,22 @@ def select_placements(
             reasons[h] = AMBIGUOUS
         allowed = [h for h in allowed if worst.session not in hyps[h].pair]
     chosen, complete = _Selector(hyps, test, cfg.max_search_steps).select(allowed)
-    chosen_set = set(chosen)
+    aliased = _aliased_sessions(hyps, test, cfg)
+    chosen_set = _without_unconfirmed_bridges(set(chosen), hyps, aliased)
+    for h in set(chosen) - chosen_set:
+        reasons[h] = AMBIGUOUS
     chosen_pairs = {hyps[h].pair for h in chosen_set}
     for h in allowed:
         if h not in chosen_set:  # beaten within its pair, or by other pairs' loop closures
             reasons[h] = CONSISTENCY if hyps[h].pair in chosen_pairs else CROSS_SESSION
     placed = {s for h in chosen_set for s in hyps[h].pair}
+    refused = {s for h in set(chosen) - chosen_set for s in hyps[h].pair}
     for s, v in pending.items():
-        verdicts[s] = v if s in placed else SessionVerdict(s, "alone")
+        if s in placed:
+            verdicts[s] = v
+        else:
+            state = AMBIGUOUS if s in refused else "alone"
+            verdicts[s] = SessionVerdict(s, state, v.support, v.competitor)
     notes = (
         []
         if complete
@@ -470,7 +523,6 @@ def session_frame(h: Hypothesis, odometry: Mapping[str, SessionOdometry]) -> F64
 
 
 # --------------------------------------------------------------------------- tables
-Pair = tuple[str, str]
 
 
 @dataclass
