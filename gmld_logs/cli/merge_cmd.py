@@ -53,7 +53,9 @@ def merge(
     """Merge the sessions of several logs into one map: loop closures, factor graph, outputs.
 
     Writes OUT/merged.mcap, merged_poses.parquet, loop_closures.parquet, candidates.parquet,
-    verification.parquet, metrics.parquet, merged.g2o, tum/, report.png and config.json.
+    verification.parquet, placements.parquet, session_summary.parquet, metrics.parquet,
+    merged.g2o, tum/, report.png and config.json. A session whose loop closures disagree (as
+    in places that repeat) is left unmerged and reported as ambiguous.
     Running again with one more log reuses everything computed for the others.
 
     Example: gmld merge session_a.mcap session_b/ -o merged
