@@ -465,8 +465,9 @@ def evaluate_trajectories(
     truth: SessionPoses,
     work: Path,
     notes: list[str],
-) -> tuple[MultiSessionAte, dict[str, tuple[I64, F64]]]:
-    """Merged-map ATE (joint and per session), before scan matching, and odometry ATE."""
+) -> tuple[MultiSessionAte | None, dict[str, tuple[I64, F64]]]:
+    """Merged-map ATE (joint and per session), before scan matching, and odometry ATE (the
+    merged ATE is None, with a note, when the connected keyframes cannot fix an alignment)."""
     est = {s: v for s, v in merged.session_poses(only_connected=True).items() if s in truth}
     unconnected = sorted(set(merged.names()) - set(merged.session_poses(True)))
     if unconnected:
@@ -478,10 +479,18 @@ def evaluate_trajectories(
         )
     metrics.add(STAGE, "sessions", len(merged.names()), "count")
     metrics.add(STAGE, "sessions_evaluated", len(est), "count")
-    result = multi_session_ate(truth, est, max_diff_ns=TIME_TOLERANCE_NS)
-    _add_rows(metrics, result.metrics(STAGE))
+    result: MultiSessionAte | None
+    try:
+        result = multi_session_ate(truth, est, max_diff_ns=TIME_TOLERANCE_NS)
+    except DegenerateAlignmentError as err:  # e.g. one straight session left in the map
+        notes.append(f"merged ATE not defined: {err}")
+        result = None
+    if result is not None:
+        _add_rows(metrics, result.metrics(STAGE))
     before = work / "optimize" / "poses_without_scan_matching.parquet"
-    if before.is_file():
+    if result is None:
+        pass
+    elif before.is_file():
         first = read_merged_poses(before).session_poses(only_connected=True)
         first = {s: v for s, v in first.items() if s in est}
         if first:
@@ -995,11 +1004,12 @@ def write_plots(
     curves: Mapping[str, PrResult],
     merged: MergedPoses,
     truth: KeyframeTruth,
-    ate_result: MultiSessionAte,
+    ate_result: MultiSessionAte | None,
     odometry: Mapping[str, tuple[I64, F64]],
     loop_closures: Sequence[tuple[str, int, str, int]],
 ) -> list[Path]:
-    """The three PNGs (the PR plot only when a curve was measured)."""
+    """The three PNGs (the PR plot only when a curve was measured, the trajectory plots only
+    when the merged ATE is defined)."""
     from gmld_logs.eval.plots import (
         plot_error_along_trajectory,
         plot_pr_curves,
@@ -1009,6 +1019,8 @@ def write_plots(
     files: list[Path] = []
     if curves:
         files.append(plot_pr_curves(curves, out_dir / "pr_curves.png"))
+    if ate_result is None:
+        return files
     T = ate_result.joint.T_gt_est
     before = {s: _dense(kf, P[:, :3, 3]) for s, (kf, P) in odometry.items()}
     after: dict[str, F64] = {}

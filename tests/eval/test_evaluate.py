@@ -533,3 +533,40 @@ def test_baselines(scene: Scene) -> None:
     assert res.value("pr_queries/scan_context") == 2 * N_AB + N_C
     assert 0.0 <= res.value("reg_recall/fpfh_ransac") <= 1.0
     assert res.value("reg_seconds/fpfh_ransac") > 0
+
+
+def test_one_straight_session_in_the_map_has_no_ate(tmp_path: Path) -> None:
+    """A merge that left one straight session in the map (the others unconnected): the merged
+    ATE is undefined (no rigid alignment fits a line), which is a note, not an error."""
+    n = 12
+    line = {
+        s: np.stack([pose((2.0 * k, dy, 0.0), 0.0) for k in range(n)])
+        for s, dy in (("a", 0.0), ("b", 50.0))
+    }
+    stamps = {s: 1_000_000_000 * (np.arange(n) + 100 * i) for i, s in enumerate(line)}
+    out = tmp_path / "out"
+    write_table(
+        "merged_poses",
+        _merged_table(line, stamps, {"a": True, "b": False}),
+        out / "merged_poses.parquet",
+    )
+    rows = []
+    for s, T in line.items():
+        t, q = se3.to_translation_quaternion(T)
+        for k in range(n):
+            rows.append(
+                {
+                    "session": s,
+                    "keyframe": k,
+                    "stamp_ns": int(stamps[s][k]),
+                    **dict(zip("xyz", t[k].tolist(), strict=True)),
+                    **dict(zip(("qx", "qy", "qz", "qw"), q[k].tolist(), strict=True)),
+                }
+            )
+    truth = tmp_path / "ground_truth.parquet"
+    pq.write_table(pa.Table.from_pylist(rows), truth)
+    summary = evaluate(out, truth, max_pairs=0)
+    names = [r[0] for r in summary.summary_rows()]
+    assert "ate_rmse" not in names
+    assert any("merged ATE not defined" in note for note in summary.notes)
+    assert summary.value("session_pairs_merged") == 0
