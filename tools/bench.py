@@ -99,6 +99,8 @@ def _lattice_cases() -> tuple[Case, ...]:
             "--lattice-templates", "1"), 4, 3),
         "lattice-three-templates": ("3 chained sessions, 3 templates", (*chain,
             "--lattice-templates", "3"), 4, 4),
+        "lattice-landmarks": ("3 chained sessions, 2 templates, 40 unique landmarks and "
+            "uneven ground", (*chain, "--lattice-landmarks", "40", "--lattice-terrain"), 4, 5),
     }  # fmt: skip
     cases = []
     for name, (what, args, n, k) in layouts.items():
