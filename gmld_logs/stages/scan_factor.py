@@ -23,6 +23,14 @@ fixed the cost is an exact quadratic in ``T[:3, :4]`` (:class:`GicpQuadratic`), 
 evaluations cost nothing per point. The factors build it in one numba pass over the
 correspondences (:func:`gicp_expansion`); :func:`find_correspondences` and
 :func:`gicp_quadratic` are the same computation in numpy, kept as its reference.
+
+How far to trust a factor: small_gicp's unit-scale covariances make ``H`` count every point as
+an independent measurement, sub-millimetre for thousands of points, whereas real scans bent by
+what de-skewing missed register centimetres off. :func:`split_spread` measures that from the
+pair itself: the source's two halves of alternate 90-degree azimuth sectors
+(:func:`sector_halves`) registered alone (:func:`register_pair`) land apart when the scans do
+not fit rigidly. :func:`information_cap` then weights the cost so that no direction claims
+more than given sigmas, keeping the shape of ``H`` (a direction it does not fix stays free).
 """
 
 from __future__ import annotations
@@ -296,6 +304,140 @@ def whitened_system(lin: GicpLinearization, scale: float = 1.0) -> tuple[F64, F6
     r[:6] = np.where(keep, proj / sq, 0.0)
     r[6] = np.sqrt(max(2.0 * scale * lin.error - float(r[:6] @ r[:6]), 0.0))
     return J, r
+
+
+@dataclass(frozen=True)
+class PairFit:
+    """A pair's own GICP optimum, reached from a start pose by Gauss-Newton on the factor's cost.
+
+    ``delta`` is the optimum ``T_target_source``; ``H`` (order rx, ry, rz, tx, ty, tz; unscaled),
+    ``error`` and ``num_inliers`` are the cost's at the optimum; ``move_t`` (m) and ``move_r``
+    (rad) how far the optimum lies from the start.
+    """
+
+    delta: F64  # (4, 4)
+    H: F64  # (6, 6)
+    error: float
+    num_inliers: int
+    num_source: int
+    move_t: float
+    move_r: float
+    iterations: int
+
+    @property
+    def error_per_inlier(self) -> float:
+        """GICP error ``0.5 r^T M r`` per inlier at the optimum (inf without inliers)."""
+        return self.error / self.num_inliers if self.num_inliers else float("inf")
+
+    @property
+    def inlier_ratio(self) -> float:
+        """Share of the source points with a target point in range at the optimum."""
+        return self.num_inliers / self.num_source if self.num_source else 0.0
+
+
+def _se3_exp(xi: F64) -> F64:
+    """``exp`` of a tangent ``[rx, ry, rz, tx, ty, tz]`` (gtsam's Pose3.Expmap)."""
+    return np.asarray(gtsam.Pose3.Expmap(np.asarray(xi, np.float64)).matrix())
+
+
+def register_pair(
+    target: GicpCloud,
+    source: GicpCloud,
+    delta0: F64,
+    max_distance: float = 1.0,
+    max_iterations: int = 10,
+    num_threads: int = 1,
+) -> PairFit:
+    """Minimise the scan-matching cost of one pair alone from ``delta0`` (``T_target_source``).
+
+    Gauss-Newton steps ``delta <- delta exp(-H^-1 b)``, correspondences searched afresh at every
+    step (as the factor does at every linearisation), until a step is below 1 mm and 0.01 deg
+    or ``max_iterations``; ``H``, ``error`` and inliers are then those at the last pose.
+    """
+    delta = np.array(delta0, dtype=np.float64)
+    lin = gicp_expansion(target, source, delta, max_distance, num_threads).linearization()
+    iterations = 0
+    while iterations < max_iterations and lin.num_inliers >= 6:
+        iterations += 1
+        damping = 1e-6 * max(float(np.trace(lin.H)) / 6.0, 1e-300)
+        step: F64 = np.asarray(np.linalg.solve(lin.H + damping * np.eye(6), -lin.b), np.float64)
+        delta = delta @ _se3_exp(step)
+        lin = gicp_expansion(target, source, delta, max_distance, num_threads).linearization()
+        if np.linalg.norm(step[3:]) < 1e-3 and np.linalg.norm(step[:3]) < np.radians(0.01):
+            break
+    move = inverse(np.asarray(delta0, np.float64)) @ delta
+    cos = np.clip((np.trace(move[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return PairFit(
+        delta,
+        lin.H,
+        lin.error,
+        lin.num_inliers,
+        len(source),
+        float(np.linalg.norm(move[:3, 3])),
+        float(np.arccos(cos)),
+        iterations,
+    )
+
+
+def sector_halves(cloud: GicpCloud) -> tuple[GicpCloud, GicpCloud]:
+    """The points of ``cloud`` in alternate 90-degree sectors of azimuth about its sensor's z
+    axis (sectors 1 and 3, sectors 2 and 4): two halves that each see all around the sensor.
+    They carry no kd-tree (as sources of :func:`gicp_expansion` they need none)."""
+    azimuth = np.arctan2(cloud.points[:, 1], cloud.points[:, 0])
+    odd = (np.floor((azimuth + np.pi) / (0.5 * np.pi)).astype(np.int64) % 2).astype(bool)
+    return (
+        GicpCloud(cloud.points[~odd], cloud.covariances[~odd], None),
+        GicpCloud(cloud.points[odd], cloud.covariances[odd], None),
+    )
+
+
+def split_spread(
+    target: GicpCloud,
+    source: GicpCloud,
+    delta0: F64,
+    max_distance: float = 1.0,
+    max_iterations: int = 10,
+    num_threads: int = 1,
+) -> tuple[float, float]:
+    """How well a pair's registration agrees with itself: each half of the source
+    (:func:`sector_halves`) registered alone from ``delta0`` (:func:`register_pair`); half the
+    distance between the two optima, ``(m, rad)``. Scans that fit rigidly give nearly the same
+    optimum from either half; a bent or smeared scan gives two different ones. An interleaved
+    split (every other point) would not see this: both halves would carry the same bend.
+    ``inf`` when a half finds fewer than 6 correspondences.
+    """
+    a, b = (
+        register_pair(target, half, delta0, max_distance, max_iterations, num_threads)
+        for half in sector_halves(source)
+    )
+    if min(a.num_inliers, b.num_inliers) < 6:
+        return float("inf"), float("inf")
+    D = inverse(a.delta) @ b.delta
+    cos = np.clip((np.trace(D[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)
+    return 0.5 * float(np.linalg.norm(D[:3, 3])), 0.5 * float(np.arccos(cos))
+
+
+def information_cap(H: F64, scale: float, sigma_t: float, sigma_r: float) -> float:
+    """The largest weight ``w <= 1`` with which ``w * scale * H`` claims no direction more
+    precisely than ``sigma_t`` (m) and ``sigma_r`` (rad): ``1 / lambda_max(S (scale H) S)``
+    with ``S = diag(sigma_r, sigma_r, sigma_r, sigma_t, sigma_t, sigma_t)``, at most 1.
+
+    The factor keeps the shape of its Hessian (a weakly constrained direction stays weaker
+    still); only its overall confidence is capped. 0 when ``H`` carries no information.
+    """
+    S = np.array([sigma_r] * 3 + [sigma_t] * 3)
+    top = float(np.linalg.eigvalsh(scale * (S[:, None] * H * S[None, :]))[-1])
+    if not np.isfinite(top) or top <= 0.0:
+        return 0.0
+    return min(1.0, 1.0 / top)
+
+
+def degeneracy(H: F64, length: float = 10.0) -> float:
+    """Smallest over largest eigenvalue of ``H`` with rotations counted at ``length`` metres
+    (1: equally constrained in every direction; near 0: a direction the pair cannot fix)."""
+    S = np.array([length] * 3 + [1.0] * 3) ** -1.0
+    ev = np.linalg.eigvalsh(S[:, None] * H * S[None, :])
+    return float(ev[0] / ev[-1]) if ev[-1] > 0 else 0.0
 
 
 class ScanMatchingFactor:
