@@ -93,12 +93,6 @@ merge:
     scan_voxel: 0.5  # Voxel of the scan-matching clouds (m).
     scan_covariance_neighbors: 20  # Neighbours per covariance.
     max_correspondence_distance: 1.0  # GICP correspondences at most this far (m).
-    scan_fit_iterations: 10  # Most Gauss-Newton steps of each half's registration in a pair's split spread (see scan_spread_factor; its cost alone, from the current estimate).
-    scan_sigma_t: 0.005  # Weight each factor's cost so that no direction of scan_scale x its GICP Hessian claims a translation sigma below max(this, scan_spread_factor x the pair's split spread) (m), the shape of the Hessian kept; null: the cost unweighted.
-    scan_sigma_r_deg: 0.02  # The same for the rotation sigma (deg).
-    scan_spread_factor: 3.0  # With scan_sigma_t: each factor's sigmas are at least this times its split spread (each half of the source scan, alternate 90-degree sectors of azimuth, registered alone from the current estimate: half the distance between the two optima), since a scan's errors are shared by all its factors (each keyframe is in up to 2 n_k); 0: no split registrations, the sigmas alone.
-    scan_max_spread_t: null  # Leave out a pair whose split spread exceeds this (m); null: no such gate.
-    scan_max_spread_r_deg: null  # The same for the rotation (deg); null: no such gate.
     overlap_voxel: 1.0  # Voxel of the overlap clouds (m; used when above scan_voxel).
     overlap_distance: 1.0  # A point overlaps when the other cloud has a point this close (m); about overlap_voxel, since both clouds are sampled on that grid.
     overlap_radius: 30.0  # Overlap is computed for keyframes at most this far apart (m).

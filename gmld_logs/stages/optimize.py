@@ -5,9 +5,7 @@ Factors: a prior fixing the first keyframe of the reference session at its odome
 session's pose-graph edges (``WORK/edges/<session>.parquet``); the verified loop closures (noise
 from their information, optionally under a robust kernel); then, in ``scan_rounds`` rounds,
 GICP scan-matching factors (:mod:`gmld_logs.stages.scan_factor`) between inter-session keyframes
-that overlap under the current estimate, each weighted by its own fit (:func:`judge_pairs`: no
-more confident than its split spread allows, ``scan_sigma_t``, ``scan_spread_factor``).
-Everything is optimised with Levenberg-Marquardt.
+that overlap under the current estimate. Everything is optimised with Levenberg-Marquardt.
 
 Connectivity: sessions are nodes and loop closures edges. The component of the reference session
 is optimised together. A session outside it is reported (``connected=False``) and keeps its
@@ -23,7 +21,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -41,15 +39,7 @@ from scipy.spatial.transform import Rotation
 from gmld_logs.errors import ConfigError, SchemaError, StageError
 from gmld_logs.geometry.se3 import inverse, to_translation_quaternion
 from gmld_logs.geometry.voxel import voxel_downsample
-from gmld_logs.stages.scan_factor import (
-    GicpCloud,
-    ScanMatchingFactor,
-    degeneracy,
-    gicp_expansion,
-    information_cap,
-    nearest_neighbors,
-    split_spread,
-)
+from gmld_logs.stages.scan_factor import GicpCloud, ScanMatchingFactor, nearest_neighbors
 from gmld_logs.tables import (
     PARQUET_COMPRESSION,
     atomic_path,
@@ -78,23 +68,12 @@ SCAN_FACTORS_SCHEMA = pa.schema(
         pa.field("overlap_ab", pa.float64(), nullable=False),
         pa.field("overlap_ba", pa.float64(), nullable=False),
         pa.field("inliers", pa.int32(), nullable=False),
-        pa.field("weight", pa.float64(), nullable=False),
-        pa.field("fit_error", pa.float64(), nullable=False),
-        pa.field("fit_inlier_ratio", pa.float64(), nullable=False),
-        pa.field("degeneracy", pa.float64(), nullable=False),
-        pa.field("spread_t", pa.float64(), nullable=False),
-        pa.field("spread_r_deg", pa.float64(), nullable=False),
     ],
     metadata={"gmld.table": "scan_factors"},
 )
 """Scan-matching factors: target keyframe a, source keyframe b (cost of b's points against a's);
 ``overlap_ab`` = share of a's points with a neighbour in b (``overlap_ba`` the reverse),
-``overlap`` = the smaller; ``inliers`` = correspondences at the end of that round; ``weight`` =
-the factor's weight on scan_scale x its cost; at the estimate before the round: ``fit_error``
-= GICP error per inlier, ``fit_inlier_ratio`` = share of b's points with a correspondence,
-``degeneracy`` = the GICP Hessian's smallest / largest eigenvalue (rotations at 10 m);
-``spread_*`` = the pair's split spread (:func:`gmld_logs.stages.scan_factor.split_spread`,
-computed in the first round the pair is in). NaN where the options did not need them."""
+``overlap`` = the smaller; ``inliers`` = correspondences at the end of that round."""
 
 
 class OptimizeConfig(BaseModel):
@@ -157,39 +136,6 @@ class OptimizeConfig(BaseModel):
     max_correspondence_distance: float = Field(
         1.0, gt=0, description="GICP correspondences at most this far (m)."
     )
-    scan_fit_iterations: int = Field(
-        10,
-        ge=1,
-        description="Most Gauss-Newton steps of each half's registration in a pair's split "
-        "spread (see scan_spread_factor; its cost alone, from the current estimate).",
-    )
-    scan_sigma_t: float | None = Field(
-        0.005,
-        gt=0,
-        description="Weight each factor's cost so that no direction of scan_scale x its GICP "
-        "Hessian claims a translation sigma below max(this, scan_spread_factor x the pair's "
-        "split spread) (m), the shape of the Hessian kept; null: the cost unweighted.",
-    )
-    scan_sigma_r_deg: float = Field(
-        0.02, gt=0, description="The same for the rotation sigma (deg)."
-    )
-    scan_spread_factor: float = Field(
-        3.0,
-        ge=0,
-        description="With scan_sigma_t: each factor's sigmas are at least this times its split "
-        "spread (each half of the source scan, alternate 90-degree sectors of azimuth, "
-        "registered alone from the current estimate: half the distance between the two "
-        "optima), since a scan's errors are shared by all its factors (each keyframe is in up "
-        "to 2 n_k); 0: no split registrations, the sigmas alone.",
-    )
-    scan_max_spread_t: float | None = Field(
-        None,
-        gt=0,
-        description="Leave out a pair whose split spread exceeds this (m); null: no such gate.",
-    )
-    scan_max_spread_r_deg: float | None = Field(
-        None, gt=0, description="The same for the rotation (deg); null: no such gate."
-    )
     overlap_voxel: float = Field(
         1.0, gt=0, description="Voxel of the overlap clouds (m; used when above scan_voxel)."
     )
@@ -251,7 +197,6 @@ class OptimizeResult:
     iterations: int  # LM iterations over all optimisations
     scan_factors_per_round: list[int]
     seconds: dict[str, float]
-    scan_pairs_left_out: list[int] = field(default_factory=list)  # per round, by their own fit
     notes: list[str] = field(default_factory=list)
     loop_weights: F64 = field(default_factory=lambda: np.zeros(0))  # per input loop closure
     loop_status: list[str] = field(default_factory=list)  # used, back_end or unconnected
@@ -660,78 +605,6 @@ def select_pairs(i: I64, j: I64, overlap: F64, minimum: float, n_k: int) -> NDAr
     return keep
 
 
-@dataclass(frozen=True)
-class JudgedPairs:
-    """Each candidate pair's fit and the weight it gets (0: left out)."""
-
-    weight: F64
-    error: F64  # GICP error per inlier at the current estimate
-    inlier_ratio: F64  # at the current estimate
-    degeneracy: F64  # of the GICP Hessian at the current estimate
-    spread_t: F64  # m, split spread (NaN: not computed)
-    spread_r_deg: F64
-
-    def subset(self, rows: NDArray[np.bool_]) -> JudgedPairs:
-        return JudgedPairs(*(np.asarray(getattr(self, f.name))[rows] for f in fields(self)))
-
-
-def _spread_needed(cfg: OptimizeConfig) -> bool:
-    return (
-        (cfg.scan_sigma_t is not None and cfg.scan_spread_factor > 0)
-        or cfg.scan_max_spread_t is not None
-        or cfg.scan_max_spread_r_deg is not None
-    )
-
-
-def judge_pairs(
-    targets: Sequence[GicpCloud],
-    sources: Sequence[GicpCloud],
-    deltas: F64,
-    cfg: OptimizeConfig,
-    known_spreads: Sequence[tuple[float, float] | None] | None = None,
-) -> JudgedPairs:
-    """Weigh each pair by its own fit at ``deltas`` (the current ``T_target_source``).
-
-    A pair whose registration disagrees with itself (split spread above ``scan_max_spread_t``
-    or ``scan_max_spread_r_deg``) is left out (weight 0). Otherwise, with ``scan_sigma_t``, its
-    weight is the :func:`~gmld_logs.stages.scan_factor.information_cap` of ``scan_scale`` x its
-    GICP Hessian at ``deltas`` to the sigmas ``max(scan_sigma_*, scan_spread_factor x spread)``:
-    a factor is trusted as far as its registration agrees with itself, never beyond the sigmas.
-    Without these options every weight is 1 and nothing is computed (figures NaN).
-    ``known_spreads`` (m, rad; per pair, None: unknown) are used instead of registering again.
-    """
-    n = len(targets)
-    nan = np.full(n, np.nan)
-    out = JudgedPairs(np.ones(n), *(nan.copy() for _ in range(5)))
-    if cfg.scan_sigma_t is None and not _spread_needed(cfg):
-        return out
-    dist, its, threads = cfg.max_correspondence_distance, cfg.scan_fit_iterations, cfg.num_threads
-    kappa = cfg.scan_spread_factor
-    for k, (tgt, src, delta) in enumerate(zip(targets, sources, deltas, strict=True)):
-        lin = gicp_expansion(tgt, src, delta, dist, threads).linearization()
-        out.error[k] = lin.error / lin.num_inliers if lin.num_inliers else np.inf
-        out.inlier_ratio[k] = lin.num_inliers / max(len(src), 1)
-        out.degeneracy[k] = degeneracy(lin.H)
-        spread_t, spread_r = 0.0, 0.0
-        if _spread_needed(cfg):
-            known = known_spreads[k] if known_spreads is not None else None
-            spread_t, spread_r = (
-                known if known is not None else split_spread(tgt, src, delta, dist, its, threads)
-            )
-            out.spread_t[k], out.spread_r_deg[k] = spread_t, np.degrees(spread_r)
-        gated = (cfg.scan_max_spread_t is not None and not spread_t <= cfg.scan_max_spread_t) or (
-            cfg.scan_max_spread_r_deg is not None
-            and not np.degrees(spread_r) <= cfg.scan_max_spread_r_deg
-        )
-        if gated or lin.num_inliers == 0:
-            out.weight[k] = 0.0
-        elif cfg.scan_sigma_t is not None:
-            sigma_t = max(cfg.scan_sigma_t, kappa * spread_t)
-            sigma_r = max(np.radians(cfg.scan_sigma_r_deg), kappa * spread_r)
-            out.weight[k] = information_cap(lin.H, cfg.scan_scale, sigma_t, sigma_r)
-    return out
-
-
 def _merged_poses_table(
     sessions: list[_Session], poses: list[F64], connected: list[bool]
 ) -> pa.Table:
@@ -942,7 +815,6 @@ def optimize(
     final_error = error0
     iterations = iters0
     per_round: list[int] = []
-    left_out: list[int] = []
     factor_rows: list[pa.Table] = []
     seconds["overlap"] = 0.0
     seconds["scan_matching"] = 0.0
@@ -955,7 +827,6 @@ def optimize(
         keyframe_ids = np.concatenate([data[k].keyframes for k in component])
         overlap_clouds = _OverlapClouds(clouds, cfg)
         gicp: dict[int, GicpCloud] = {}
-        spreads: dict[tuple[int, int], tuple[float, float]] = {}  # per pair, computed once
         seconds["load"] += time.perf_counter() - t0
         for rnd in range(1, cfg.scan_rounds + 1):
             t0 = time.perf_counter()
@@ -981,31 +852,6 @@ def optimize(
                 break
 
             t0 = time.perf_counter()
-            pair_keys = list(zip(pi.tolist(), pj.tolist(), strict=True))
-            judged = judge_pairs(
-                [gicp[a] for a, _ in pair_keys],
-                [gicp[b] for _, b in pair_keys],
-                inverse(current[pi]) @ current[pj],
-                cfg,
-                [spreads.get(key) for key in pair_keys],
-            )
-            for key, st, sr in zip(
-                pair_keys, judged.spread_t, np.radians(judged.spread_r_deg), strict=True
-            ):
-                if not np.isnan(st):
-                    spreads.setdefault(key, (float(st), float(sr)))
-            used = judged.weight > 0
-            left_out.append(int(np.sum(~used)))
-            if not np.any(used):
-                per_round.append(0)
-                notes.append(
-                    f"scan-matching round {rnd}: all {len(pi)} overlapping pairs left out by "
-                    "their own fit"
-                )
-                seconds["scan_matching"] += time.perf_counter() - t0
-                break
-            keep[np.flatnonzero(keep)[~used]] = False
-            pi, pj, judged = pi[used], pj[used], judged.subset(used)
             graph = gtsam.NonlinearFactorGraph(base)
             states = [
                 ScanMatchingFactor(
@@ -1014,10 +860,10 @@ def optimize(
                     gicp[a],
                     gicp[b],
                     cfg.max_correspondence_distance,
-                    cfg.scan_scale * w,
+                    cfg.scan_scale,
                     cfg.num_threads,
                 )
-                for a, b, w in zip(pi.tolist(), pj.tolist(), judged.weight.tolist(), strict=True)
+                for a, b in zip(pi.tolist(), pj.tolist(), strict=True)
             ]
             for state in states:
                 graph.add(state.factor())
@@ -1039,12 +885,6 @@ def optimize(
                         "overlap_ab": o_ij[keep],
                         "overlap_ba": o_ji[keep],
                         "inliers": pa.array([st.inliers for st in states], pa.int32()),
-                        "weight": judged.weight,
-                        "fit_error": judged.error,
-                        "fit_inlier_ratio": judged.inlier_ratio,
-                        "degeneracy": judged.degeneracy,
-                        "spread_t": judged.spread_t,
-                        "spread_r_deg": judged.spread_r_deg,
                     },
                     schema=SCAN_FACTORS_SCHEMA,
                 )
@@ -1111,7 +951,6 @@ def optimize(
         iterations=iterations,
         scan_factors_per_round=per_round,
         seconds=seconds,
-        scan_pairs_left_out=left_out,
         notes=notes,
         loop_weights=_per_row(closures.rows, weights, n_rows, 0.0),
         loop_status=_per_row(closures.rows, status, n_rows, "unconnected").tolist(),
@@ -1127,7 +966,6 @@ __all__ = [
     "SessionResult",
     "candidate_pairs",
     "gtsam_information",
-    "judge_pairs",
     "optimize",
     "pair_overlaps",
     "select_pairs",

@@ -22,24 +22,18 @@ from gmld_logs.stages.optimize import (
     OptimizeConfig,
     candidate_pairs,
     gtsam_information,
-    judge_pairs,
     optimize,
     select_pairs,
 )
 from gmld_logs.stages.scan_factor import (
     Correspondences,
     GicpCloud,
-    degeneracy,
     find_correspondences,
     gicp_error,
     gicp_expansion,
     gicp_linearize,
     gicp_quadratic,
-    information_cap,
-    register_pair,
     scan_matching_factor,
-    sector_halves,
-    split_spread,
     whitened_system,
 )
 from gmld_logs.tables import (
@@ -113,11 +107,8 @@ def _write_session(
     rng: np.random.Generator,
     yaw_bias: float,
     noise: float,
-    bend_deg: float = 0.0,
 ) -> Session:
-    """Keyframes (points within range, sensor frame) and drifting odometry edges; with
-    ``bend_deg`` each cloud is bent by a turn ~ N(0, bend_deg) over its sweep (:func:`_bent`,
-    drawn from a generator of its own)."""
+    """Keyframes (points within range, sensor frame) and drifting odometry edges."""
     n = len(gt)
     rel_gt = inverse(gt[:-1]) @ gt[1:]
     rel = np.stack(
@@ -139,12 +130,6 @@ def _write_session(
         near = world[np.linalg.norm(world - T[:3, 3], axis=1) < SENSOR_RANGE]
         local = (near - T[:3, 3]) @ T[:3, :3]
         clouds.append((local + rng.normal(0, 0.01, local.shape)).astype(np.float32))
-    if bend_deg:
-        turns = np.random.default_rng([n, 7]).normal(0.0, bend_deg, n)
-        clouds = [
-            _bent(c.astype(np.float64), t).astype(np.float32)
-            for c, t in zip(clouds, turns, strict=True)
-        ]
     keyframes = pa.table(
         {
             "session": [name] * n,
@@ -224,23 +209,16 @@ def _ate(est: F64, gt: F64) -> float:
 
 
 def _street(
-    work: Path,
-    seed: int,
-    yaw_bias: float,
-    noise: float,
-    with_c: bool = True,
-    length: float = 90.0,
-    bend_deg: float = 0.0,
+    work: Path, seed: int, yaw_bias: float, noise: float, with_c: bool = True, length: float = 90.0
 ) -> tuple[Session, Session, Session | None]:
-    """Sessions a (eastwards, y = -2), b (westwards, y = +2) and c (y = 0, x 10..52); a's and
-    b's clouds bent by ``bend_deg`` (see :func:`_write_session`)."""
+    """Sessions a (eastwards, y = -2), b (westwards, y = +2) and c (y = 0, x 10..52)."""
     rng = np.random.default_rng(seed)
     world = _world(seed)
     xs = np.arange(0.0, length, 3.0)
     gt_a = np.stack([_pose(x, -2.0, 0.05 * np.sin(x / 9)) for x in xs])
     gt_b = np.stack([_pose(x + 1.0, 2.0, np.pi + 0.05 * np.cos(x / 7)) for x in xs[::-1]])
-    a = _write_session(work, world, "a_street", gt_a, rng, yaw_bias, noise, bend_deg)
-    b = _write_session(work, world, "b_street", gt_b, rng, yaw_bias, noise, bend_deg)
+    a = _write_session(work, world, "a_street", gt_a, rng, yaw_bias, noise)
+    b = _write_session(work, world, "b_street", gt_b, rng, yaw_bias, noise)
     c = None
     if with_c:
         gt_c = np.stack([_pose(x, 0.0, 0.0) for x in np.arange(10.0, 55.0, 3.0)])
@@ -565,126 +543,3 @@ def test_bent_odometry_is_flagged(tmp_path: Path) -> None:
     fine = optimize(tmp_path, [a.name, b.name], _closures(a, b, pairs, rng, 0.002), cfg)
     assert not fine.sessions[b.name].bent
     assert fine.sessions[b.name].bend_t_max < 0.05
-
-
-def _bent(points: F64, deg: float) -> F64:
-    """``points`` (sensor frame) turned about z by ``deg`` x (azimuth / 2 pi - 1/2): a scan
-    whose de-skewing missed a turn of ``deg`` over the sweep (a seam behind the sensor)."""
-    u = (np.arctan2(points[:, 1], points[:, 0]) % (2 * np.pi)) / (2 * np.pi) - 0.5
-    R = Rotation.from_rotvec(u[:, None] * np.radians([0.0, 0.0, deg])).as_matrix()
-    return np.einsum("nij,nj->ni", R, points)
-
-
-def _scan_pair(bend_deg: float = 0.0) -> tuple[GicpCloud, GicpCloud, F64, F64]:
-    """Two keyframes of the street 5 m apart (source optionally bent), the true
-    ``T_target_source`` and a start 10 cm / 0.6 deg off it."""
-    world = _world(0)
-    rng = np.random.default_rng(0)
-    Ti, Tj = _pose(30.0, -2.0, 0.02), _pose(33.0, 2.0, np.pi - 0.03)
-    clouds = []
-    for T in (Ti, Tj):
-        near = world[np.linalg.norm(world - T[:3, 3], axis=1) < SENSOR_RANGE]
-        clouds.append((near - T[:3, 3]) @ T[:3, :3] + rng.normal(0, 0.01, (len(near), 3)))
-    target = GicpCloud.from_points(clouds[0], 0.5)
-    source = GicpCloud.from_points(_bent(clouds[1], bend_deg), 0.5)
-    truth = inverse(Ti) @ Tj
-    start = _perturb(truth, np.array([0.005, -0.01, 0.01]), np.array([0.1, -0.05, 0.02]))
-    return target, source, truth, start
-
-
-def test_pair_registration_reaches_the_optimum_and_its_halves_agree_on_rigid_scans() -> None:
-    target, source, truth, start = _scan_pair()
-    fit = register_pair(target, source, start, 1.0, 10)
-    err = inverse(truth) @ fit.delta
-    assert np.linalg.norm(err[:3, 3]) < 0.03
-    assert fit.move_t > 0.08  # the start was 11 cm off
-    assert fit.inlier_ratio > 0.5 and fit.error_per_inlier < 0.2
-    # At the optimum the gradient vanishes: one more registration stays put.
-    again = register_pair(target, source, fit.delta, 1.0, 10)
-    assert again.move_t < 2e-3 and again.move_r < np.radians(0.02)
-    spread_t, spread_r = split_spread(target, source, start, 1.0, 10)
-    assert spread_t < 0.015 and np.degrees(spread_r) < 0.05
-    half_a, half_b = sector_halves(source)
-    assert len(half_a) + len(half_b) == len(source)
-    assert 0.35 < len(half_a) / len(source) < 0.65
-
-
-def test_a_bent_scan_is_down_weighted_and_a_gate_leaves_it_out() -> None:
-    """The same pair with the source bent by 2 deg over its sweep: its halves disagree by
-    centimetres, so its factor gets a far smaller weight, and the spread gate leaves it out."""
-    rigid = _scan_pair(0.0)
-    bent = _scan_pair(2.0)
-    (rigid_t, _), (bent_t, bent_r) = (
-        split_spread(t, s, d, 1.0, 10) for t, s, _, d in (rigid, bent)
-    )
-    assert bent_t > 0.05 > 5 * rigid_t, (rigid_t, bent_t)
-    assert np.degrees(bent_r) > 0.2
-
-    cfg = OptimizeConfig()
-    assert cfg.scan_sigma_t is not None and cfg.scan_spread_factor > 0  # the default weighs
-    targets, sources = [rigid[0], bent[0]], [rigid[1], bent[1]]
-    starts = np.stack([rigid[3], bent[3]])
-    judged = judge_pairs(targets, sources, starts, cfg)
-    assert np.all(judged.weight > 0)
-    assert judged.weight[1] < 0.1 * judged.weight[0], judged.weight
-    np.testing.assert_allclose(judged.spread_t, [rigid_t, bent_t], rtol=1e-6)
-    # No direction of a weighted factor claims more than max(sigma, factor x spread).
-    for k, (t, s, _, d) in enumerate((rigid, bent)):
-        sigma_r = np.radians(
-            max(cfg.scan_sigma_r_deg, cfg.scan_spread_factor * judged.spread_r_deg[k])
-        )
-        sigma_t = max(cfg.scan_sigma_t, cfg.scan_spread_factor * judged.spread_t[k])
-        S = np.array([sigma_r] * 3 + [sigma_t] * 3)
-        H = gicp_expansion(t, s, d, cfg.max_correspondence_distance).linearization().H
-        info = judged.weight[k] * cfg.scan_scale * H
-        assert np.linalg.eigvalsh(S[:, None] * info * S[None, :])[-1] == pytest.approx(
-            1.0, rel=1e-3
-        )
-    # Spreads already known are not computed again.
-    again = judge_pairs(targets, sources, starts, cfg, [(0.5, 0.01), None])
-    assert again.spread_t[0] == 0.5 and again.weight[0] < 0.01 * judged.weight[0]
-    assert again.spread_t[1] == judged.spread_t[1]
-
-    gated = judge_pairs(targets, sources, starts, OptimizeConfig(scan_max_spread_t=0.03))
-    assert gated.weight[0] > 0 and gated.weight[1] == 0
-    plain = judge_pairs(targets, sources, starts, OptimizeConfig(scan_sigma_t=None))
-    assert plain.weight.tolist() == [1.0, 1.0] and np.all(np.isnan(plain.spread_t))
-
-
-def test_information_cap_keeps_the_shape_of_a_degenerate_hessian() -> None:
-    """A corridor-like Hessian (nothing along x): the cap scales the strong directions down to
-    the sigmas and the missing one stays missing; a weak factor is not scaled up."""
-    H = np.diag([4e6, 4e6, 1e6, 1e-3, 9e8, 9e8])  # rx, ry, rz, tx (degenerate), ty, tz
-    w = information_cap(H, 0.01, 0.05, np.radians(0.5))
-    info = w * 0.01 * H
-    assert info[4, 4] == pytest.approx(1 / 0.05**2)  # the strongest direction: 5 cm
-    assert info[3, 3] < 1e-9  # x: still no information
-    assert degeneracy(H) < 1e-9 < degeneracy(np.eye(6))
-    assert information_cap(np.eye(6) * 1e-3, 0.01, 0.05, 0.01) == 1.0
-    assert information_cap(np.zeros((6, 6)), 0.01, 0.05, 0.01) == 0.0
-
-
-def test_factors_of_bent_scans_do_not_spoil_an_accurate_merge(tmp_path: Path) -> None:
-    """Accurate odometry and loop closures, scans bent by ~2 deg each: GICP between them
-    lands centimetres off. Unweighted, the factors pull the merge off (the issue on BALM); weighed
-    by their split spread (the default) they leave it where the loop closures put it. Rigid
-    scans with an offset loop closure are still corrected (test above)."""
-    a, b, _ = _street(tmp_path, seed=6, yaw_bias=0.0, noise=0.002, with_c=False, length=60.0,
-                      bend_deg=2.0)  # fmt: skip
-    lc = _closures(a, b, _matching(a, b, 8), np.random.default_rng(1), noise=0.002)
-    gt = np.concatenate([a.gt, b.gt])[:, :3, 3]
-
-    def ate(cfg: OptimizeConfig) -> tuple[float, float, Any]:
-        result = optimize(tmp_path, [a.name, b.name], lc, cfg)
-        before = np.concatenate(list(result.poses_without_scan_matching.values()))[:, :3, 3]
-        after = np.concatenate(list(result.poses.values()))[:, :3, 3]
-        return _ate(before, gt), _ate(after, gt), result
-
-    _, unweighted, _ = ate(OptimizeConfig(**FAST, scan_sigma_t=None))
-    without, weighted, result = ate(OptimizeConfig(**FAST))  # its scan_factors table stays
-    assert unweighted > 3 * without, (without, unweighted)
-    assert weighted < 1.5 * without, (without, weighted)
-    assert result.num_scan_factors > 0
-    factors = pq.read_table(tmp_path / "optimize" / "scan_factors.parquet").to_pandas()
-    assert (factors["weight"] > 0).all() and (factors["weight"] < 1).all()
-    assert factors["spread_t"].median() > 0.01
