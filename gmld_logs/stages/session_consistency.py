@@ -228,8 +228,8 @@ class _Graph:
         self.adj[a].remove(h)
         self.adj[b].remove(h)
 
-    def path(self, start: str, goal: str, avoid: str | None = None) -> list[_Step] | None:
-        """Hops of a shortest walk from ``start`` to ``goal`` (not through ``avoid``)."""
+    def path(self, start: str, goal: str) -> list[_Step] | None:
+        """Hops of a shortest walk from ``start`` to ``goal``."""
         if start == goal:
             return []
         prev: dict[str, _Step] = {}
@@ -240,7 +240,7 @@ class _Graph:
             for s in frontier:
                 for h in self.adj.get(s, []):
                     t = self.hyps[h].other(s)
-                    if t in seen or t == avoid:
+                    if t in seen:
                         continue
                     seen.add(t)
                     prev[t] = _Step(h, s)
@@ -254,18 +254,6 @@ class _Graph:
             frontier = nxt
         return None
 
-    def component(self, start: str) -> set[str]:
-        seen = {start}
-        frontier = [start]
-        while frontier:
-            s = frontier.pop()
-            for h in self.adj.get(s, []):
-                t = self.hyps[h].other(s)
-                if t not in seen:
-                    seen.add(t)
-                    frontier.append(t)
-        return seen
-
 
 class _Selector:
     def __init__(self, hyps: Sequence[Hypothesis], test: _CycleTest, max_steps: int) -> None:
@@ -273,10 +261,10 @@ class _Selector:
         self.test = test
         self.max_steps = max_steps
 
-    def agrees(self, graph: _Graph, h: int, avoid: str | None = None) -> bool | None:
+    def agrees(self, graph: _Graph, h: int) -> bool | None:
         """Whether ``h`` agrees with the chosen set ``graph`` (None: no cycle to test it on)."""
         a, b = self.hyps[h].pair
-        back = graph.path(b, a, avoid)
+        back = graph.path(b, a)
         if back is None:
             return None
         return self.test.consistent([_Step(h, a), *back])
