@@ -19,9 +19,9 @@ merge:
     model: null  # Weights file (default: the shipped weights).
     device: cpu  # cpu or cuda.
     batch: 1  # Keyframes prepared (voxelised, neighbour pyramid built) ahead of the model by as many threads; 1: one at a time.
-    workers: 1  # Processes describing keyframes at once on the CPU, each with its share of torch's threads (1: the stage's own process with all of them). On 2 cores, 2 workers of one thread described kitti00-all keyframes 13-15 % faster (0.31-0.34 s against 0.37-0.39 s a keyframe) after a start of about 4 s.
-    crop_radius: training  # Describe only the points within this distance of the sensor (m); training: the radius the weights were trained with (40 m for the shipped ones); null: all points. tools/eval_registration.py, 30 pairs per set: SVD recall 63/83/3 % uncropped, 93/90/13 % at 40 m (suburban-102, urban-101, BALM), and 0.33 s a HDL-64E keyframe instead of 0.80 s.
-    yaw_average: 1  # Describe every keyframe at this many headings about its sensor and give each keypoint of the cloud as logged the mean of its descriptors over them (learned descriptors only; the stage then runs the model this many times a keyframe). BALM, all 677 pairs (tools/eval_registration.py --yaw-average 8): SVD recall 56.3 % against 38.4 % with 1, clique-SVD 82.3 % against 75.5 %.
+    workers: 1  # Processes describing keyframes at once on the CPU, each with its share of torch's threads (1: the stage's own process with all of them). Each worker loads its own copy of the model before its first keyframe.
+    crop_radius: training  # Describe only the points within this distance of the sensor (m); training: the radius the weights were trained with (crop_radius in the weights' card; 40 m for the shipped ones); null: all points.
+    yaw_average: 1  # Describe every keyframe at this many headings about its sensor and give each keypoint of the cloud as logged the mean of its descriptors over them (learned descriptors only; the stage then runs the model this many times a keyframe).
   candidates:
     method: gmld  # Descriptor method (gmld or fpfh).
     s: 256  # Smallest descriptor distances averaged.
@@ -30,7 +30,7 @@ merge:
     pooling: gem  # Global descriptor: mean, gem (sign-split GeM p=3) or mean_max.
     top_k: 10  # Keyframes retrieved per keyframe and direction.
     scan_context_select: true  # Also select, per keyframe, its retrieved pair of smallest Scan Context distance (below scan_context_threshold); false: the paper's rule alone.
-    scan_context_threshold: 0.55  # Scan Context distance below which a pair can be selected; tools/calibrate_scan_context.py on the four training worlds: 98 % of true best matches (< 5 m) lie below 0.55, and 41 % of false ones (> 20 m), which verify rejects.
+    scan_context_threshold: 0.55  # Scan Context distance below which a pair can be selected by scan_context_select (tools/calibrate_scan_context.py calibrates it on training worlds); verify checks every pair selected.
     intra_session: false  # Also pairs within each session.
     min_index_gap: 50  # Intra-session pairs: keyframe indices at least this far apart.
     batch_pairs: 8  # Keyframe pairs per batched matmul.
@@ -44,12 +44,12 @@ merge:
     consistency_tau: 1.0  # Length consistency tolerance |d_a - d_b| (m).
     clique_exact_limit: 100  # Max clique: exact search up to this many vertices after pruning.
     min_correspondences: 6  # Fewer consistent correspondences: rejected (svd).
-    max_loaded_keyframes: 160  # Keyframes of a session pair held prepared at once (GICP clouds, descriptors): 384 held 15-18 GB of HDL-64E keyframes (kitti00-all); bounds memory, not results.
-    yaw_hypotheses: 1  # Describe each keyframe at this many headings about its sensor and start GICP from the hypothesis whose clique is largest (the describe stage then describes every keyframe this many times). BALM, all 677 pairs (tools/eval_registration.py --yaws 8): clique-SVD recall 81.4 % against 75.5 % with 1; BALM merge: the same 10 loop closures, describe 382 s against 59 s.
+    max_loaded_keyframes: 160  # Keyframes of a session pair held prepared at once (GICP clouds, descriptors); bounds memory, not results.
+    yaw_hypotheses: 1  # Describe each keyframe at this many headings about its sensor and start GICP from the hypothesis whose clique is largest (the describe stage then describes every keyframe this many times).
     initial_guesses: [svd, scan_context]  # GICP starts tried in turn until one passes: svd (descriptor correspondences, the paper) and scan_context (the Scan Context yaw, no translation).
     coarse_voxel: 1.0  # Voxel of the coarse GICP (m); null: no coarse stage.
     coarse_max_correspondence_distance: 2.0  # Coarse GICP correspondence distance (m).
-    coarse_min_inlier_ratio: 0.7  # Share of coarse source points with a match below which a candidate is rejected before the fine GICP. tools/coarse_gate.py: candidates the fine GICP alone accepts had 0.86-0.96 (demo) and 0.90-0.96 (BALM); those it rejects 0.00-0.94, so the gate only saves time, and the fine checks still decide.
+    coarse_min_inlier_ratio: 0.7  # Share of coarse source points with a match below which a candidate is rejected before the fine GICP: it saves time, and the fine checks still decide.
     voxel: 0.3  # GICP downsampling voxel (m).
     covariance_neighbors: 20  # Neighbours per point covariance.
     max_correspondence_distance: 1.0  # GICP (m).
@@ -99,7 +99,7 @@ merge:
     overlap_candidates: 20  # Nearest other-session keyframes per keyframe whose overlap is computed.
     lm_max_iterations: 100  # Levenberg-Marquardt iterations.
     lm_relative_tolerance: 1.0e-05  # LM relative error decrease.
-    num_threads: 2  # Threads for kd-tree searches and covariances (OpenMP; the stage runs alone, so as many as the cores: 2 halve a 12,000-point batch search on 2 cores).
+    num_threads: 2  # Threads for kd-tree searches and covariances (OpenMP); the stage runs alone, so as many as the machine's cores.
   output:
     map_voxel: 0.5  # Voxel of the merged map cloud (m).
     with_inputs: false  # Copy the input channels into merged.mcap.

@@ -158,9 +158,9 @@ class CandidatesConfig(BaseModel):
     scan_context_threshold: float = Field(
         0.55,
         gt=0,
-        description="Scan Context distance below which a pair can be selected; "
-        "tools/calibrate_scan_context.py on the four training worlds: 98 % of true best "
-        "matches (< 5 m) lie below 0.55, and 41 % of false ones (> 20 m), which verify rejects.",
+        description="Scan Context distance below which a pair can be selected by "
+        "scan_context_select (tools/calibrate_scan_context.py calibrates it on training "
+        "worlds); verify checks every pair selected.",
     )
     intra_session: bool = Field(False, description="Also pairs within each session.")
     min_index_gap: int = Field(

@@ -32,17 +32,14 @@ class DescribeConfig(BaseModel):
         1,
         ge=1,
         description="Processes describing keyframes at once on the CPU, each with its share of "
-        "torch's threads (1: the stage's own process with all of them). On 2 cores, 2 workers "
-        "of one thread described kitti00-all keyframes 13-15 % faster (0.31-0.34 s against "
-        "0.37-0.39 s a keyframe) after a start of about 4 s.",
+        "torch's threads (1: the stage's own process with all of them). Each worker loads "
+        "its own copy of the model before its first keyframe.",
     )
     crop_radius: float | Literal["training"] | None = Field(
         "training",
         description="Describe only the points within this distance of the sensor (m); "
-        "training: the radius the weights were trained with (40 m for the shipped ones); null: "
-        "all points. tools/eval_registration.py, 30 pairs per set: SVD recall 63/83/3 % "
-        "uncropped, 93/90/13 % at 40 m (suburban-102, urban-101, BALM), and 0.33 s a HDL-64E "
-        "keyframe instead of 0.80 s.",
+        "training: the radius the weights were trained with (crop_radius in the weights' "
+        "card; 40 m for the shipped ones); null: all points.",
     )
 
     yaw_average: int = Field(
@@ -51,9 +48,7 @@ class DescribeConfig(BaseModel):
         le=36,
         description="Describe every keyframe at this many headings about its sensor and give "
         "each keypoint of the cloud as logged the mean of its descriptors over them (learned "
-        "descriptors only; the stage then runs the model this many times a keyframe). BALM, "
-        "all 677 pairs (tools/eval_registration.py --yaw-average 8): SVD recall 56.3 % against "
-        "38.4 % with 1, clique-SVD 82.3 % against 75.5 %.",
+        "descriptors only; the stage then runs the model this many times a keyframe).",
     )
 
     @field_validator("crop_radius")

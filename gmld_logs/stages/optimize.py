@@ -158,8 +158,8 @@ class OptimizeConfig(BaseModel):
     num_threads: int = Field(
         2,
         ge=1,
-        description="Threads for kd-tree searches and covariances (OpenMP; the stage runs alone, "
-        "so as many as the cores: 2 halve a 12,000-point batch search on 2 cores).",
+        description="Threads for kd-tree searches and covariances (OpenMP); the stage runs "
+        "alone, so as many as the machine's cores.",
     )
 
 

@@ -133,8 +133,7 @@ class VerifyConfig(BaseModel):
         160,
         ge=2,
         description="Keyframes of a session pair held prepared at once (GICP clouds, "
-        "descriptors): 384 held 15-18 GB of HDL-64E keyframes (kitti00-all); bounds memory, "
-        "not results.",
+        "descriptors); bounds memory, not results.",
     )
     yaw_hypotheses: int = Field(
         1,
@@ -142,9 +141,7 @@ class VerifyConfig(BaseModel):
         le=36,
         description="Describe each keyframe at this many headings about its sensor and start "
         "GICP from the hypothesis whose clique is largest (the describe stage then describes "
-        "every keyframe this many times). BALM, all 677 pairs (tools/eval_registration.py "
-        "--yaws 8): clique-SVD recall 81.4 % against 75.5 % with 1; BALM merge: the same 10 "
-        "loop closures, describe 382 s against 59 s.",
+        "every keyframe this many times).",
     )
     initial_guesses: tuple[InitialGuess, ...] = Field(
         ("svd", "scan_context"),
@@ -163,9 +160,7 @@ class VerifyConfig(BaseModel):
         ge=0,
         le=1,
         description="Share of coarse source points with a match below which a candidate is "
-        "rejected before the fine GICP. tools/coarse_gate.py: candidates the fine GICP alone "
-        "accepts had 0.86-0.96 (demo) and 0.90-0.96 (BALM); those it rejects 0.00-0.94, so "
-        "the gate only saves time, and the fine checks still decide.",
+        "rejected before the fine GICP: it saves time, and the fine checks still decide.",
     )
     voxel: float = Field(0.3, gt=0, description="GICP downsampling voxel (m).")
     covariance_neighbors: int = Field(20, ge=5, description="Neighbours per point covariance.")
