@@ -1,8 +1,7 @@
-# `gmld train --config pipelines/train.yaml`: the default CPU configuration (2 cores, a few hours).
-# Smaller than the paper's model: backbone width 16 (paper-size: 64), neighbour limits 32,
-# clouds cropped to 40 m and at most 12k points during training. Learning rate 3e-4 decayed
-# exponentially by 0.95 every 1000 steps (the paper's "5e-5 decayed by 0.05 every 7 steps" is
-# ambiguous; a higher rate suits this short CPU schedule).
+# `gmld train --config pipelines/train-ablation-noplane.yaml --steps 250`: the paper's "without
+# the plane embedding" ablation (use_plane: false: GeoTransformer's embeddings only), trained
+# from scratch on four of the training worlds of pipelines/train.yaml with 2.4 m positive
+# patches. Not shipped.
 train:
   model:
     voxel: 0.3

@@ -1,19 +1,10 @@
-# `gmld train --config pipelines/train-arcade-split.yaml`: the simulated control of session 15's
-# BALM split runs (pipelines/train-balm-split*.yaml). Fine-tuned on 77 real scans of the north of
-# the BALM courtyard, the shipped weights learnt the training pairs (descriptor precision there
-# 0.08 -> 0.36) but not the held-out south (0.165 -> 0.174). Does the same happen with about as
-# few simulated scans? Data: two regions of the held-out arcade world (docs/simulator.md),
+# `gmld train --config pipelines/train-arcade-split.yaml`: pipelines/train-balm-split.yaml on
+# simulated scans: fine-tunes the shipped weights for 1,000 steps on the west of the held-out
+# arcade world and validates on its east. Data (data/val-arcade from
+# `python tools/make_training_data.py --out data/val-arcade --split val-arcade --sensor os0_128 --length 600`):
 #   A=data/val-arcade/arcade-131-os0_128/sim; G="--truth $A/ground_truth/ground_truth.parquet --y-min 40 --y-max 80"
 #   python tools/make_log_training_data.py $A/session_0.mcap $A/session_1.mcap $G --x-min -100 --x-max -60 --out data/arcade131-west
 #   python tools/make_log_training_data.py $A/session_0.mcap $A/session_1.mcap $G --x-min -58 --x-max -18 --out data/arcade131-east
-# (80 and 45 keyframes; python tools/region_overlap.py data/arcade131-west data/arcade131-east:
-# a median 65.5 % of an eastern scan's voxels were seen from the west, against 88.6 % in BALM).
-# The rule, written before the first step, is the BALM runs': the fine-tune generalises if the
-# uniform average of the validated steps (250-1,000, runs/arcade-split15/validated/) gets an SVD
-# recall at least 10 points above the shipped file's and an inlier ratio at least 2 points above
-# it, both on the same 30 eastern pairs of
-#   python tools/eval_registration.py --max-pairs 30 --methods gmld --sim data/arcade131-east --balm none
-# Otherwise the settings of the BALM runs (seed 15, 2 threads, 1,000 steps).
 train:
   model:
     voxel: 0.3

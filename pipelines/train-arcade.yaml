@@ -1,8 +1,8 @@
-# `gmld train --config pipelines/train-arcade.yaml`: session 14's fine-tune of the shipped weights
-# for scenes like the real BALM courtyard: the HDL-64E training worlds plus two `arcade` worlds
-# (campus paths under covered walkways, OS0-128 class sensor: ceilings overhead, as in BALM's
-# scans), with tilts of up to 10 deg (BALM's handheld sensor tilts a median 10 deg, up to
-# 37 deg; the paper's augmentation is 3 deg). 1,000 steps on 2 CPU threads; see docs/model.md.
+# `gmld train --config pipelines/train-arcade.yaml`: fine-tunes the shipped weights for 1,000
+# steps on the HDL-64E training worlds plus two `arcade` worlds (campus paths under covered
+# walkways, scanned by an OS0-128 class sensor, so with ceilings overhead), with roll and pitch
+# augmentation of up to 10 deg. Data: pipelines/train.yaml's, and
+#   python tools/make_training_data.py --out data/train-arcade --split train-arcade --sensor os0_128
 train:
   model:
     voxel: 0.3

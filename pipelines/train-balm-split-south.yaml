@@ -1,16 +1,8 @@
-# `gmld train --config pipelines/train-balm-split-south.yaml`: the second fold of session 15's
-# test of training on real scans (the first: pipelines/train-balm-split.yaml, which says how the
-# two data roots are made). It fine-tunes the shipped weights on the south of the real BALM
-# courtyard (data/balm-south, 83 keyframes) and validates on its north (data/balm-north, 77),
-# scans never trained on. Weights trained on BALM are never shipped or committed (the data may
-# be used for testing only, ../shared/data/README.md).
-# The rule, written before the first step, is the first fold's with the roots swapped: real
-# training data closes (part of) the gap if the uniform average of the validated steps
-# (250-1,000, kept in runs/balm-split15-south/validated/) gets an SVD recall at least 10 points
-# (3 pairs of 30) above the shipped file's and an inlier ratio at least 2 points above it, both
-# on the same 30 northern pairs of
-#   python tools/eval_registration.py --max-pairs 30 --methods gmld --sim data/balm-north --balm none
-# Otherwise the settings of pipelines/train.yaml (seed 15, 2 threads, 1,000 steps).
+# `gmld train --config pipelines/train-balm-split-south.yaml`: pipelines/train-balm-split.yaml
+# with the regions swapped: trains on the south of the BALM courtyard (data/balm-south) and
+# validates on its north (data/balm-north); that file says how both are made. The BALM data may
+# be used for testing only (../shared/data/README.md): weights trained on it are never shipped
+# or committed.
 train:
   model:
     voxel: 0.3

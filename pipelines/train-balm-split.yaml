@@ -1,19 +1,11 @@
-# `gmld train --config pipelines/train-balm-split.yaml`: session 15's test of training on real
-# scans. It fine-tunes the shipped weights on the north of the real BALM courtyard and validates
-# on its south, scans never trained on:
+# `gmld train --config pipelines/train-balm-split.yaml`: fine-tunes the shipped weights for
+# 1,000 steps on the north of the real BALM courtyard and validates on its south, scans never
+# trained on. Data:
 #   B=../shared/data/balm_realworld; M="--truth $B/ground_truth.csv --truth-sessions a=session_a,b=session_b"
 #   python tools/make_log_training_data.py $B/session_a.mcap $B/session_b $M --y-min 3 --out data/balm-north
 #   python tools/make_log_training_data.py $B/session_a.mcap $B/session_b $M --y-max 1 --out data/balm-south
-# (77 and 83 keyframes; the 17 between y = 1 and 3 m are in neither). The south's scans see
-# walls that northern scans also saw, from other places: a held-out set of viewpoints, not of
-# surfaces. The BALM data may be used for testing only (../shared/data/README.md), so weights
-# trained on it are never shipped or committed: this run answers a question.
-# The question and its rule, written before the first step: real training data closes (part of)
-# the gap if the uniform average of the validated checkpoints (steps 250-1,000) gets an SVD
-# recall at least 10 points (3 pairs of 30) above the shipped file's and an inlier ratio at
-# least 2 points above it, both on the same 30 southern pairs of
-#   python tools/eval_registration.py --max-pairs 30 --methods gmld --sim data/balm-south --balm none
-# Otherwise the settings of pipelines/train.yaml (seed 15, 2 threads, 1,000 steps).
+# The BALM data may be used for testing only (../shared/data/README.md): weights trained on it
+# are never shipped or committed.
 train:
   model:
     voxel: 0.3

@@ -1,9 +1,8 @@
-# `gmld train --config pipelines/train-gpu.yaml`: the full-size model for one CUDA GPU.
-# The paper's widths (backbone 64), neighbour limits at the 0.8 quantile measured on HDL-64E
-# keyframes (54-57 across the stages; 57 for all), whole clouds (no crop, no point cap), the
-# training worlds of the CPU run. Not run yet: no GPU has been lent to this project, so its
-# time and memory are unmeasured; train from scratch (no init_from: the CPU weights are
-# another width).
+# `gmld train --config pipelines/train-gpu.yaml`: the paper-size model for one CUDA GPU:
+# backbone width 64, decoder 256, neighbour limits 57 (the 0.8 quantile of neighbourhood sizes
+# on HDL-64E keyframes), whole clouds (no crop, no point cap), the training worlds of
+# pipelines/train.yaml. Trains from scratch (the CPU weights have another width). It has never
+# been run, so its time and memory are unknown.
 train:
   model:
     voxel: 0.3
@@ -30,7 +29,7 @@ train:
   pair_min_overlap: 0.3
   crop_radius: null
   max_points: null
-  positive_radius: 0.6  # the CPU configuration's measured choice (docs/model.md); was 2.4
+  positive_radius: 0.6  # as pipelines/train.yaml (docs/method.md)
   overlap_threshold: 0.3
   num_correspondences: 256
   checkpoint_every: 500

@@ -1,9 +1,7 @@
-# `gmld train --config pipelines/train-handheld-long.yaml`: session 18's run u, which goes on
-# with session 17's run t (pipelines/train-handheld.yaml) from its step 750 to step 2,250 on the
-# same data and settings. The run directory starts as a copy of run t's:
-#   cp -r runs/cpu-t17 runs/cpu-u18
-# so the trainer resumes from run t's checkpoint (exact resume: as if run t had been configured for 2,250 steps).
-# See docs/model.md, "Session 18".
+# `gmld train --config pipelines/train-handheld-long.yaml`: pipelines/train-handheld.yaml's run
+# continued to step 2,250 on the same data and settings. Start the run directory as a copy of
+# that run's (`cp -r runs/cpu-t17 runs/cpu-u18`), so the trainer resumes exactly from its
+# checkpoint.
 train:
   model:
     voxel: 0.3
@@ -21,7 +19,7 @@ train:
   train_data: [data/train, data/train-handheld]
   val_data: [data/val]
   out: runs/cpu-u18
-  init_from: null   # resumes runs/cpu-u18/checkpoint.pt, a copy of run t's step 750
+  init_from: null   # resumes runs/cpu-u18/checkpoint.pt
   seed: 17
   steps: 2250
   threads: 2

@@ -1,9 +1,7 @@
-# `gmld train --config pipelines/train-handheld-same-share.yaml`: run x, planned in session 19 as
-# the control of run w (pipelines/train-handheld-share.yaml): the same start (the session-18 file),
-# seed, optimiser and steps, with the hand-held pairs drawn at their own share (about 26 % of
-# the steps, as in runs t and u) instead of three times as often. The starting file:
+# `gmld train --config pipelines/train-handheld-same-share.yaml`: pipelines/train-handheld-share.yaml
+# with the hand-held pairs drawn at their own share (train_data_repeats [1, 1]): the same start,
+# seed, optimiser and steps. The starting file (init_from) is in git history:
 #   git show 20636cc:gmld_logs/weights/gmld-cpu.pt > runs/s19/s18.pt
-# Its rule (written before its first step): run w's. See docs/model.md, "Session 19".
 train:
   model:
     voxel: 0.3

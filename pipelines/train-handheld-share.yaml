@@ -1,10 +1,8 @@
-# `gmld train --config pipelines/train-handheld-share.yaml`: session 19's run w, a fine-tune of
-# the file shipped in session 18 on run u's data (pipelines/train-handheld-long.yaml) with the
-# hand-held pairs drawn three times as often: about 51 % of the steps instead of 26 %
-# (train_data_repeats). The starting file is in git history:
+# `gmld train --config pipelines/train-handheld-share.yaml`: fine-tunes a weights file
+# (init_from) for 1,500 steps on pipelines/train-handheld.yaml's data with the hand-held pairs
+# drawn three times as often as their share (train_data_repeats [1, 3]). The starting file
+# (init_from) is in git history:
 #   git show 20636cc:gmld_logs/weights/gmld-cpu.pt > runs/s19/s18.pt
-# and the data are those of pipelines/train-handheld.yaml's header. 1,500 steps on 2 CPU
-# threads; see docs/model.md, "Session 19".
 train:
   model:
     voxel: 0.3

@@ -1,12 +1,10 @@
-# `gmld train --config pipelines/train-handheld.yaml`: session 17's fine-tune of the shipped weights
-# for hand-held scans like the real BALM courtyard's: the HDL-64E training worlds plus two
-# `arcade` worlds scanned by a 64-beam sensor with a 90 deg field (os0_64: BALM's scans fall on
-# rings about 1.4 deg apart) that is physically tilted a median 10 deg per keyframe
-# (`--sensor-tilt 10`; BALM's tilts a median 9.8 deg). Made with
+# `gmld train --config pipelines/train-handheld.yaml`: fine-tunes the shipped weights for 750
+# steps on the HDL-64E training worlds plus two `arcade` worlds scanned by a hand-held sensor:
+# 64 beams over a 90 deg field (os0_64), physically tilted a median 10 deg per keyframe; roll and
+# pitch augmentation of up to 10 deg. Data:
 #   python tools/make_training_data.py --out data/train
 #   python tools/make_training_data.py --out data/train-handheld --split train-arcade \
 #     --sensor os0_64 --sensor-tilt 10
-# 750 steps on 2 CPU threads; see docs/model.md, "Session 17".
 train:
   model:
     voxel: 0.3

@@ -1,12 +1,7 @@
-# `gmld train --config pipelines/train-turned-long.yaml`: session 23's run z, which goes on
-# with session 21's run y (pipelines/train-turned.yaml, the session-21 file's run) from its step
-# 1,500 to step 3,000 on the same data and settings. The run directory starts as a copy of
-# run y's:
-#   cp -r runs/cpu-y21 runs/cpu-z23
-# so the trainer resumes from run y's checkpoint (exact resume: as if run y had been
-# configured for 3,000 steps). Its rule (written before its first step): docs/model.md,
-# "Session 23"; it held, and the average of its validated steps 1,750-3,000 is shipped since
-# session 24 (docs/model.md, "Session 24").
+# `gmld train --config pipelines/train-turned-long.yaml`: pipelines/train-turned.yaml's run
+# continued to step 3,000 on the same data and settings: the configuration of the shipped
+# weights (docs/model.md). Start the run directory as a copy of that run's
+# (`cp -r runs/cpu-y21 runs/cpu-z23`), so the trainer resumes exactly from its checkpoint.
 train:
   model:
     voxel: 0.3

@@ -1,11 +1,9 @@
-# `gmld train --config pipelines/train-turned.yaml`: run y (session 21). BALM's pairs fail with
-# the turn between the scans (session 20: SVD recall 61 / 45 / 12 / 11 % for 0-30 / 30-90 /
-# 90-150 / 150-180 deg), while three quarters of the training pairs turn less than 30 deg. This
-# run keeps only the training pairs turned by 30 deg or more (10,786 of 41,801) and draws
-# the street worlds twice, so the hand-held pairs keep about the share they had in runs t, u
-# and x (26 %). Otherwise run x: from the shipped (session-18) file, 1,500 steps, a fresh Adam
-# at 3e-4, seed 21. The starting file: git show 20636cc:gmld_logs/weights/gmld-cpu.pt >
-# runs/s21/s18.pt. Its rule (written before its first step): docs/model.md, "Session 21".
+# `gmld train --config pipelines/train-turned.yaml`: fine-tunes a weights file (init_from) for
+# 1,500 steps on pipelines/train-handheld.yaml's data, keeping only the training pairs whose
+# true rotation is 30 deg or more (pair_min_turn_deg: walked revisits turn between the scans,
+# most pairs along a drive do not) and drawing the street worlds twice (train_data_repeats
+# [2, 1]). A fresh Adam at 3e-4, seed 21. The starting file (init_from) is in git history:
+#   git show 20636cc:gmld_logs/weights/gmld-cpu.pt > runs/s21/s18.pt
 train:
   model:
     voxel: 0.3

@@ -1,19 +1,12 @@
-# `gmld train --config pipelines/train.yaml`: the default CPU configuration (2 cores, a few hours).
-# Smaller than the paper's model: backbone width 16 (paper-size: 64), neighbour limits 32,
-# clouds cropped to 40 m and at most 12k points during training. Learning rate 3e-4 decayed
-# exponentially by 0.95 every 1000 steps (the paper's "5e-5 decayed by 0.05 every 7 steps" is
-# ambiguous; a higher rate suits this short CPU schedule).
-# Positives: keypoint patches of radius 0.6 m (session 6; was 2.4 m, the keypoint spacing, whose
-# positives lie a median 2.1 m apart and whose training lowered the held-out inlier ratio from
-# 7.4 % to 2.8 % over 1,750 steps; see docs/model.md). The transformation loss stays out of this
-# schedule (warm-up 20,000 steps): with 0-7 % held-out SVD recall its matches were mostly wrong,
-# and in session 11, from the sessions 7-10 weights, 1,000 steps with it (weight 1.0) validated
-# worse than 1,000 without (docs/model.md).
-# The file shipped in sessions 12-16 was the average of steps 1,250-3,000 of runs/cpu-r06c (this
-# configuration), which began from the file shipped in sessions 7-10 (step 2,000 of
-# runs/cpu-r06, itself begun from step 250 of runs/cpu-default; both in git history). Later
-# files fine-tuned it further (pipelines/train-handheld*.yaml, train-turned*.yaml); the shipped
-# one: docs/model.md.
+# `gmld train --config pipelines/train.yaml`: the CPU configuration (2 cores) on the simulated
+# HDL-64E training worlds. Data: `python tools/make_training_data.py --out data/train` and
+# `python tools/make_training_data.py --out data/val --split val --length 600`.
+# Smaller than the paper's model: backbone width 16 (paper: 64), neighbour limits 32, training
+# clouds cropped to 40 m and at most 12k points. Learning rate 3e-4 decayed by 0.95 every 1000
+# steps (an exponential reading of the paper's schedule). Positives are keypoint patches of
+# radius 0.6 m (keypoints lie about 2.4 m apart, so wider patches make neighbouring keypoints
+# each other's positives). The transformation loss waits 20,000 steps, so it stays out of a CPU
+# schedule. Starts from the shipped weights. Why each differs from the paper: docs/method.md.
 train:
   model:
     voxel: 0.3
