@@ -749,11 +749,10 @@ def report() -> str:
         "",
         '- Without scan-matching cost factors: the "without" column of Table I.',
         "- Without keypoints, without the plane embedding: the same merge of the demo's logs "
-        "with weights trained like the step-250 file shipped until session 7 (250 steps, "
-        "2.4 m patches) but with the switch off. The shipped column is the shipped file "
-        "(since session 12: 5,000 steps further on), so it does not isolate the modules (see the "
-        "ablation bullet "
-        "above for the like-for-like figures):",
+        "with weights trained 250 steps from scratch with 2.4 m patches and the switch off "
+        "(pipelines/train-ablation-*.yaml). The shipped column is the shipped file, trained "
+        '10,500 steps, so it does not isolate the modules ("Model ablations" above has the '
+        "like-for-like figures):",
         "",
         *table_ablations(runs),
         "",
