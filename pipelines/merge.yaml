@@ -47,6 +47,7 @@ merge:
     max_loaded_keyframes: 160  # Keyframes of a session pair held prepared at once (GICP clouds, descriptors); bounds memory, not results.
     yaw_hypotheses: 1  # Describe each keyframe at this many headings about its sensor and start GICP from the hypothesis whose clique is largest (the describe stage then describes every keyframe this many times).
     initial_guesses: [svd, scan_context]  # GICP starts tried in turn until one passes: svd (descriptor correspondences, the paper) and scan_context (the Scan Context yaw, no translation).
+    registration: gmld  # Registration of each candidate: gmld (the starts of initial_guesses, then GICP and the checks below), kiss-matcher (KISS-Matcher's global registration of the two GICP clouds, no descriptors, as the start of the same GICP and checks), both (gmld first, then kiss-matcher for the candidates gmld does not accept).
     coarse_voxel: 1.0  # Voxel of the coarse GICP (m); null: no coarse stage.
     coarse_max_correspondence_distance: 2.0  # Coarse GICP correspondence distance (m).
     coarse_min_inlier_ratio: 0.7  # Share of coarse source points with a match below which a candidate is rejected before the fine GICP: it saves time, and the fine checks still decide.

@@ -34,7 +34,11 @@ def evaluate(
     ],
     truth_format: Annotated[str, typer.Option(help="auto, sim, balm or tum.")] = "auto",
     baselines: Annotated[
-        bool, typer.Option(help="Also Scan Context (place recognition) and FPFH + RANSAC.")
+        bool,
+        typer.Option(
+            help="Also Scan Context (place recognition), FPFH + RANSAC and KISS-Matcher "
+            "(registration)."
+        ),
     ] = False,
     max_pairs: Annotated[
         int, typer.Option(help="Registration pairs sampled (fixed seed); 0 skips registration.")

@@ -60,15 +60,17 @@ suffix names another method or estimate; ``session`` is null for run-wide figure
   ``candidates_selected``, ``candidates_selected_true`` and ``candidates_selected_precision``.
 * Registration: all cross-session keyframe pairs within 5 m in ground truth
   (``reg_pairs_within``), sampled to ``max_pairs`` with a fixed seed (``reg_pairs``); ``reg_*``
-  is the system's registration (:func:`gmld_logs.stages.verify.register_candidate` with the
-  merge's :class:`~gmld_logs.stages.verify.VerifyConfig`: by default max-clique filtered SVD on
-  the s = 256 best correspondences, then GICP, and the Scan Context yaw start when that fails),
-  ``/svd`` plain SVD on the s best correspondences
+  is the system's registration (the one :func:`gmld_logs.stages.verify.registration_backend`
+  gives for the merge's :class:`~gmld_logs.stages.verify.VerifyConfig`: by default max-clique
+  filtered SVD on the s = 256 best correspondences, then GICP, and the Scan Context yaw start
+  when that fails), ``/svd`` plain SVD on the s best correspondences
   (:func:`gmld_logs.model.registration.register_from_descriptors`, the paper's descriptor-only
-  figure), ``/svd_clique`` the clique-filtered SVD alone, ``/fpfh_ransac`` the baseline (with
-  baselines): ``reg_recall`` (RE < 5 deg and TE < 2 m, over all pairs), ``reg_te_mean``,
-  ``reg_re_mean``, ``reg_te_median``, ``reg_re_median`` (over the recalled pairs),
-  ``reg_seconds`` (mean per pair); ``reg_accepted``: share of pairs passing verify's own checks.
+  figure), ``/svd_clique`` the clique-filtered SVD alone, ``/fpfh_ransac`` and
+  ``/kiss_matcher`` the baselines (with baselines; FPFH + RANSAC and KISS-Matcher on the
+  keyframe clouds as logged, no GICP after them): ``reg_recall`` (RE < 5 deg and TE < 2 m, over
+  all pairs), ``reg_te_mean``, ``reg_re_mean``, ``reg_te_median``, ``reg_re_median`` (over the
+  recalled pairs), ``reg_seconds`` (mean per pair); ``reg_accepted``: share of pairs passing
+  verify's own checks.
 """
 
 from __future__ import annotations
@@ -875,11 +877,13 @@ def _register_chunk(
     import torch
 
     from gmld_logs.baselines.fpfh_ransac import fpfh_ransac
+    from gmld_logs.baselines.kiss_matcher import kiss_matcher
     from gmld_logs.model.registration import register_from_descriptors
     from gmld_logs.stages.scan_contexts import read_scan_contexts
-    from gmld_logs.stages.verify import prepare_cloud, register_candidate
+    from gmld_logs.stages.verify import prepare_cloud, registration_backend
 
     cfg = merge_verify_config(work.parent)
+    register = registration_backend(cfg)
     need: dict[str, set[int]] = {}
     for r in pairs.reshape(-1).tolist():
         need.setdefault(str(truth.sessions[r]), set()).add(int(truth.keyframes[r]))
@@ -917,7 +921,7 @@ def _register_chunk(
         )
         t1 = time.perf_counter()
         both = (places[sa][ka], places[sb][kb]) if places else None
-        reg = register_candidate(da, db, gicp_cloud(sa, ka), gicp_cloud(sb, kb), cfg, both)
+        reg = register(da, db, gicp_cloud(sa, ka), gicp_cloud(sb, kb), cfg, both)
         t2 = time.perf_counter()
         estimates["svd"].append(T_svd.numpy().astype(np.float64))
         estimates["svd_clique"].append(reg.T_svd)
@@ -933,6 +937,13 @@ def _register_chunk(
                 T_fr = nan
             seconds["fpfh_ransac"] += time.perf_counter() - t3
             estimates["fpfh_ransac"].append(T_fr)
+            t4 = time.perf_counter()
+            try:
+                T_km = kiss_matcher(clouds[sb][kb], clouds[sa][ka]).T_b_a  # b onto a: T_a_b
+            except StageError:
+                T_km = nan
+            seconds["kiss_matcher"] += time.perf_counter() - t4
+            estimates["kiss_matcher"].append(T_km)
 
 
 def evaluate_registrations(
@@ -963,7 +974,7 @@ def evaluate_registrations(
     if len(pairs) == 0:
         notes.append("no cross-session keyframe pair within 5 m: registration not evaluated")
         return
-    names = ["system", "svd", "svd_clique"] + (["fpfh_ransac"] if baselines else [])
+    names = ["system", "svd", "svd_clique"] + (["fpfh_ransac", "kiss_matcher"] if baselines else [])
     estimates: dict[str, list[F64]] = {n: [] for n in names}
     seconds = dict.fromkeys(names, 0.0)
     accepted: list[bool] = []

@@ -12,7 +12,9 @@ Per selected candidate (keyframe a of session A, keyframe b of session B):
    from ``T_a_b_svd``, ``scan_context`` from the yaw of the two clouds' Scan Context match
    (:mod:`.scan_contexts`; no translation: loop-closure keyframes lie within ``max_distance``),
    which needs no descriptor correspondences at all. The row keeps the first guess that passed,
-   else the first one tried (column ``initial_guess``). From that start, a coarse GICP
+   else the first one tried (column ``initial_guess``). ``registration: kiss-matcher`` starts
+   from KISS-Matcher's global registration instead, ``both`` from it where these starts fail
+   (:mod:`.verify_backends`). From that start, a coarse GICP
    (``coarse_voxel`` clouds, ``coarse_max_correspondence_distance``) rejects the hopeless
    cheaply: out of iterations (``gicp_failed``), farther than ``max_distance`` plus that
    correspondence distance (``distance``) or fewer than ``coarse_min_inlier_ratio`` inliers
@@ -148,6 +150,13 @@ class VerifyConfig(BaseModel):
         min_length=1,
         description="GICP starts tried in turn until one passes: svd (descriptor "
         "correspondences, the paper) and scan_context (the Scan Context yaw, no translation).",
+    )
+    registration: Literal["gmld", "kiss-matcher", "both"] = Field(
+        "gmld",
+        description="Registration of each candidate: gmld (the starts of initial_guesses, then "
+        "GICP and the checks below), kiss-matcher (KISS-Matcher's global registration of the "
+        "two GICP clouds, no descriptors, as the start of the same GICP and checks), both (gmld "
+        "first, then kiss-matcher for the candidates gmld does not accept).",
     )
     coarse_voxel: float | None = Field(
         1.0, gt=0, description="Voxel of the coarse GICP (m); null: no coarse stage."
@@ -532,11 +541,13 @@ def register_rows(
     offset: int = 0,
     total: int | None = None,
 ) -> list[Registration]:
-    """:func:`register_candidate` for the keyframe pairs ``(kf_a[i], kf_b[i])``."""
+    """The registration of ``cfg.registration`` (:func:`registration_backend`) for the keyframe
+    pairs ``(kf_a[i], kf_b[i])``."""
     regs: list[Registration] = []
+    register = registration_backend(cfg)
     for n, (ka, kb) in enumerate(zip(kf_a.tolist(), kf_b.tolist(), strict=True)):
         regs.append(
-            register_candidate(
+            register(
                 _get(a.descriptions, ka, a, "descriptions"),
                 _get(b.descriptions, kb, b, "descriptions"),
                 _get(a.clouds, ka, a, "clouds"),
@@ -551,6 +562,15 @@ def register_rows(
         if progress is not None:
             progress(offset + n + 1, total if total is not None else len(kf_a))
     return regs
+
+
+def registration_backend(cfg: VerifyConfig) -> Callable[..., Registration]:
+    """The per-candidate registration ``cfg.registration`` names (:mod:`.verify_backends`)."""
+    if cfg.registration == "gmld":
+        return register_candidate
+    from gmld_logs.stages.verify_backends import backend  # built on this module
+
+    return backend(cfg.registration)
 
 
 def verification_table(
@@ -917,6 +937,6 @@ def run_verify(
         guesses.update(_accepted_guesses(table))
     summary.reasons = {r: reasons.get(r, 0) for r in REASONS}
     summary.accepted = summary.reasons["accepted"]
-    summary.accepted_by = {g: guesses.get(g, 0) for g in ("svd", "scan_context")}
+    summary.accepted_by = {g: guesses.get(g, 0) for g in ("svd", "scan_context", "kiss_matcher")}
     summary.seconds = time.perf_counter() - start
     return summary

@@ -533,6 +533,8 @@ def test_baselines(scene: Scene) -> None:
     assert res.value("pr_queries/scan_context") == 2 * N_AB + N_C
     assert 0.0 <= res.value("reg_recall/fpfh_ransac") <= 1.0
     assert res.value("reg_seconds/fpfh_ransac") > 0
+    assert 0.0 <= res.value("reg_recall/kiss_matcher") <= 1.0
+    assert res.value("reg_seconds/kiss_matcher") > 0
 
 
 def test_one_straight_session_in_the_map_has_no_ate(tmp_path: Path) -> None:
