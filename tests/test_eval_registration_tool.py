@@ -139,3 +139,62 @@ def test_reorient_turns_the_clouds_but_not_the_world(tool: ModuleType, orientati
         assert np.allclose(turns, 0.0, atol=1e-4)
     with pytest.raises(ValueError, match="use one of sensor"):
         tool.reorient(keyframes, "upside-down")
+
+
+def _kabsch(source: NDArray[np.float32], target: NDArray[np.float32]) -> NDArray[np.float64]:
+    """The exact ``T_target_source`` of two clouds that list the same world points in order."""
+    from gmld_logs.geometry.consistency import kabsch
+
+    return kabsch(source.astype(np.float64), target.astype(np.float64))
+
+
+def test_global_registrations_are_rows_of_the_same_pairs(tool: ModuleType) -> None:
+    _, learned = tool.evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40)
+    summaries, rows = tool.evaluate_global(_keyframes(), _kabsch, max_pairs=10)
+    assert summaries["global"]["recall"] == 1.0 and summaries["global"]["pairs"] == 4
+    assert set(rows["estimator"]) == {"global"} and rows["te_m"].max() < 1e-4
+    svd = learned.filter(pl.col("estimator") == "svd")
+    assert rows.select("i", "j", "turn_deg").equals(svd.select("i", "j", "turn_deg"))
+    assert rows.columns == learned.columns
+
+    def fails(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+        return np.full((4, 4), np.nan)
+
+    summaries, rows = tool.evaluate_global(_keyframes(), fails, max_pairs=10)
+    assert summaries["global"]["recall"] == 0.0 and not rows["registered"].any()
+
+
+def test_given_pairs_replace_the_benchmark_pairs(tool: ModuleType) -> None:
+    from gmld_logs.model.pairs import mine_pairs, transforms_of
+
+    keyframes = _keyframes()
+    pairs = mine_pairs(
+        transforms_of(keyframes["T_world_sensor"]), keyframes["session"], clouds=None
+    ).filter((pl.col("i") == 0) & (pl.col("j") == 1))  # one intra-session pair
+    for summaries, rows in (
+        tool.evaluate(keyframes, _ByIndex(), max_pairs=10, s=40, pairs=pairs),
+        tool.evaluate_global(keyframes, _kabsch, max_pairs=10, pairs=pairs),
+    ):
+        assert rows.select("i", "j").unique().rows() == [(0, 1)]
+        assert all(r["recall"] == 1.0 for r in summaries.values())
+
+
+REAL = TOOLS.parent.parent / "shared" / "data" / "real_scans" / "kitti_raw_a.mcap"
+
+
+@pytest.mark.skipif(not REAL.is_file(), reason=f"{REAL} absent (the shared real recordings)")
+def test_real_recording_pairs_have_a_refined_reference(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.syspath_prepend(str(TOOLS))
+    real = importlib.import_module("real_scan_pairs")
+    from gmld_logs.model.pairs import transforms_of
+
+    keyframes, pairs, dropped = real.recording_pairs(REAL, min_distance=16.0)
+    assert keyframes.height == 22 and set(keyframes["session"]) == {"kitti_raw_a"}
+    assert pairs.height >= 1 and dropped == 0  # a 17 m straight drive: its two ends
+    assert (pairs["distance"] >= 16.0).all() and (pairs["j"] > pairs["i"]).all()
+    T = transforms_of(pairs["T_j_i"])
+    odom = transforms_of(keyframes["T_world_sensor"])
+    for (i, j), T_j_i in zip(pairs.select("i", "j").rows(), T, strict=True):
+        T_odom = np.linalg.inv(odom[j]) @ odom[i]
+        assert np.linalg.norm(T_j_i[:3, 3] - T_odom[:3, 3]) <= real.MAX_SHIFT_M
+        assert np.linalg.norm(T_j_i[:3, 3]) > 15.0  # the car drove forward, not nowhere

@@ -1,15 +1,22 @@
 """Registration from descriptors alone (SVD on the s = 256 best correspondences, no GICP).
 
 Usage: .venv/bin/python tools/eval_registration.py [--model PATH] [--sim data/val] [--balm DIR]
-       [--max-pairs 200] [--methods gmld,fpfh] [--crop-radius 40] [--noise SIGMA]
-       [--pairs-out PAIRS.parquet] [--orient sensor|random-yaw|true-yaw|true-level|true-world]
-       [--yaws K] [--yaw-average K]
+       [--real PATH ...] [--real-min-distance 10]
+       [--max-pairs 200] [--methods gmld,fpfh,fpfh-ransac,kiss-matcher] [--crop-radius 40]
+       [--noise SIGMA] [--pairs-out PAIRS.parquet]
+       [--orient sensor|random-yaw|true-yaw|true-level|true-world] [--yaws K] [--yaw-average K]
 Pairs: all keyframe pairs within 5 m in the ground truth (inter-session, plus intra-session
-revisits at least 30 keyframes apart). Prints recall (RE < 5 deg and TE < 2 m), mean TE and RE
-of the recalled pairs, per data set and method, as a Markdown table. Two estimators per method:
-`svd` is the paper's (SVD on all s best correspondences), `svd+clique` first keeps the maximum
-clique of length-consistent correspondences (the verify stage's coarse pose, still no GICP). The
-inlier ratio is the share of the s best correspondences within 0.6 m under the true pose.
+revisits at least 30 keyframes apart). `--real` takes raw real recordings (clouds only; default
+the recordings of ../shared/data/real_scans, none when absent): their pairs are the scans at
+least `--real-min-distance` apart, with KISS-ICP odometry refined by GICP as the reference
+(tools/real_scan_pairs.py; not available with `--orient`). Prints recall (RE < 5 deg and
+TE < 2 m), mean TE and RE of the recalled pairs, per data set and method, as a Markdown table.
+Two estimators per descriptor method (gmld, fpfh): `svd` is the paper's (SVD on all s best
+correspondences), `svd+clique` first keeps the maximum clique of length-consistent
+correspondences (the verify stage's coarse pose, still no GICP). The inlier ratio is the share
+of the s best correspondences within 0.6 m under the true pose. The global registrations
+`fpfh-ransac` (open3d) and `kiss-matcher` (KISS-Matcher) take the clouds as logged (no crop),
+estimator `global`; their time is their whole call.
 `--sim` takes data roots: simulated ones (tools/make_training_data.py) or roots of your own logs
 (tools/make_log_training_data.py); `--balm none` leaves out the real BALM pairs.
 `--pairs-out` also writes each pair's errors, so that two files' runs on the same pairs can be
@@ -30,13 +37,18 @@ from __future__ import annotations
 import argparse
 import tempfile
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
 import polars as pl
 import torch
+from real_scan_pairs import recording_pairs
 from scipy.spatial.transform import Rotation
 
+from gmld_logs.baselines.fpfh_ransac import fpfh_ransac
+from gmld_logs.baselines.kiss_matcher import kiss_matcher
+from gmld_logs.errors import StageError
 from gmld_logs.geometry.se3 import rotation_angle
 from gmld_logs.ingest.session import ingest_log
 from gmld_logs.model.data_roots import TRUTH_FILES, find_roots, root_keyframes, truth_file
@@ -66,6 +78,23 @@ from gmld_logs.tables import atomic_path, points_column, transforms_column
 ROOT = Path(__file__).resolve().parents[1]
 RECALL_RE_DEG, RECALL_TE_M = 5.0, 2.0  # a pair registers below both
 ORIENTATIONS = ("sensor", "random-yaw", "true-yaw", "true-level", "true-world")
+DESCRIPTORS = ("gmld", "fpfh")
+GlobalRegistration = Callable[[np.ndarray, np.ndarray], np.ndarray]
+
+
+def _fpfh_ransac(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    return fpfh_ransac(source, target)[0]
+
+
+def _kiss_matcher(source: np.ndarray, target: np.ndarray) -> np.ndarray:
+    return kiss_matcher(source, target).T_b_a
+
+
+#: Global registrations of a source cloud onto a target cloud: ``T_target_source``, NaN failed.
+GLOBAL: dict[str, GlobalRegistration] = {
+    "fpfh-ransac": _fpfh_ransac,
+    "kiss-matcher": _kiss_matcher,
+}
 
 
 def data_sets(sim: list[Path], balm: Path | None) -> list[tuple[str, pl.DataFrame]]:
@@ -92,6 +121,23 @@ def add_data_options(parser: argparse.ArgumentParser, max_pairs: int) -> None:
         "--balm", type=Path, default=ROOT.parent / "shared" / "data" / "balm_realworld"
     )
     parser.add_argument("--max-pairs", type=int, default=max_pairs)
+
+
+def real_sets(
+    paths: list[Path], min_distance: float
+) -> list[tuple[str, pl.DataFrame, pl.DataFrame]]:
+    """(name, keyframes, reference pairs) per raw recording (a directory: its ``*.mcap``)."""
+    files = sorted(f for p in paths for f in (sorted(p.glob("*.mcap")) if p.is_dir() else [p]))
+    out = []
+    for path in files:
+        keyframes, pairs, dropped = recording_pairs(path, min_distance)
+        print(
+            f"{path.name}: {keyframes.height} scans, {pairs.height} pairs at least "
+            f"{min_distance:g} m apart ({dropped} dropped: refinement disagrees or fits badly)",
+            flush=True,
+        )
+        out.append((f"real {path.stem} (>= {min_distance:g} m)", keyframes, pairs))
+    return out
 
 
 def benchmark_pairs(keyframes: pl.DataFrame) -> pl.DataFrame:
@@ -123,6 +169,7 @@ def _summary(rows: pl.DataFrame, seconds: float) -> dict[str, float]:
         "te": float(te_a[ok].mean()) if ok.any() else float("nan"),
         "re": float(re_a[ok].mean()) if ok.any() else float("nan"),
         "seconds": seconds,
+        "seconds_per_pair": seconds / rows.height if rows.height else float("nan"),
     }
 
 
@@ -190,13 +237,15 @@ def evaluate(
     seed: int = 0,
     noise: float = 0.0,
     yaws: int = 1,
+    pairs: pl.DataFrame | None = None,
 ) -> tuple[dict[str, dict[str, float]], pl.DataFrame]:
     """Per estimator its summary, and one row per pair and estimator (``i``, ``j``, their
     sessions, ``distance_m`` between the sensors, ``turn_deg``: the true rotation between
     them, ``estimator``, ``re_deg``, ``te_m``, ``registered``, ``inlier_ratio``, ``yaw_deg``:
     the yaw hypothesis the estimator chose). With ``yaws`` > 1 the source cloud of every pair
-    is described at that many yaws (:mod:`gmld_logs.stages.yaw_search`)."""
-    pairs = sample_pairs(benchmark_pairs(keyframes), max_pairs, seed)
+    is described at that many yaws (:mod:`gmld_logs.stages.yaw_search`). ``pairs``: the pairs
+    to sample from (default :func:`benchmark_pairs`)."""
+    pairs = sample_pairs(benchmark_pairs(keyframes) if pairs is None else pairs, max_pairs, seed)
     clouds = clouds_of(keyframes["points"])
     if noise > 0:
         clouds = add_noise(clouds, noise, seed)
@@ -255,6 +304,56 @@ def evaluate(
     return summaries, rows
 
 
+def evaluate_global(
+    keyframes: pl.DataFrame,
+    register: GlobalRegistration,
+    max_pairs: int,
+    seed: int = 0,
+    noise: float = 0.0,
+    pairs: pl.DataFrame | None = None,
+) -> tuple[dict[str, dict[str, float]], pl.DataFrame]:
+    """:func:`evaluate` for a global registration of the clouds as logged (estimator
+    ``global``; no inlier ratio, yaw 0): cloud i registered onto cloud j, against ``T_j_i``.
+    A registration that raises ``StageError`` (too few points) counts as failed."""
+    pairs = sample_pairs(benchmark_pairs(keyframes) if pairs is None else pairs, max_pairs, seed)
+    clouds = clouds_of(keyframes["points"])
+    if noise > 0:
+        clouds = add_noise(clouds, noise, seed)
+    re, te = [], []
+    t0 = time.perf_counter()
+    for i, j, T_flat in pairs.select("i", "j", "T_j_i").iter_rows():
+        try:
+            T = register(clouds[i], clouds[j])
+        except StageError:
+            T = np.full((4, 4), np.nan)
+        r, t = (
+            registration_errors(T, np.asarray(T_flat).reshape(4, 4))
+            if np.isfinite(T).all()
+            else (np.inf, np.inf)
+        )
+        re.append(r)
+        te.append(t)
+    seconds = time.perf_counter() - t0
+    truths = transforms_of(pairs["T_j_i"]) if pairs.height else np.zeros((0, 4, 4))
+    rows = pl.DataFrame(
+        {
+            "i": pairs["i"].to_numpy(),
+            "j": pairs["j"].to_numpy(),
+            "session_i": pairs["session_i"].to_list(),
+            "session_j": pairs["session_j"].to_list(),
+            "distance_m": pairs["distance"].to_numpy(),
+            "turn_deg": np.degrees(rotation_angle(truths)),
+            "estimator": ["global"] * pairs.height,
+            "re_deg": np.asarray(re, dtype=np.float64),
+            "te_m": np.asarray(te, dtype=np.float64),
+            "inlier_ratio": [None] * pairs.height,
+            "yaw_deg": np.zeros(pairs.height),
+        },
+        schema_overrides={"i": pl.Int64, "j": pl.Int64, "inlier_ratio": pl.Float64},
+    ).with_columns(registered=(pl.col("re_deg") < RECALL_RE_DEG) & (pl.col("te_m") < RECALL_TE_M))
+    return {"global": _summary(rows, seconds)}, rows
+
+
 def write_pair_rows(rows: pl.DataFrame, path: Path) -> None:
     """The per-pair table as Parquet, written atomically."""
     with atomic_path(path) as tmp:
@@ -265,7 +364,24 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--model", type=Path, default=None)
     add_data_options(parser, max_pairs=200)
-    parser.add_argument("--methods", default="gmld,fpfh")
+    parser.add_argument(
+        "--real",
+        type=Path,
+        nargs="*",
+        default=[ROOT.parent / "shared" / "data" / "real_scans"],
+        help="Raw real recordings (clouds only) or directories of them; none: leave out.",
+    )
+    parser.add_argument(
+        "--real-min-distance",
+        type=float,
+        default=10.0,
+        help="Real recordings: pairs of scans at least this far apart (m, by the odometry).",
+    )
+    parser.add_argument(
+        "--methods",
+        default="gmld,fpfh",
+        help=f"Comma-separated, of {', '.join((*DESCRIPTORS, *GLOBAL))}.",
+    )
     parser.add_argument(
         "--crop-radius",
         type=float,
@@ -312,30 +428,57 @@ def main() -> None:
         parser.error(f"--yaws {args.yaws}: need at least 1")
     if args.yaw_average < 1:
         parser.error(f"--yaw-average {args.yaw_average}: need at least 1")
+    chosen = args.methods.split(",")
+    unknown = [m for m in chosen if m not in (*DESCRIPTORS, *GLOBAL)]
+    if unknown:
+        parser.error(f"--methods {unknown[0]}: choose among {', '.join((*DESCRIPTORS, *GLOBAL))}")
+    real = [p for p in args.real if p.exists()]
+    if real and args.orient != "sensor":
+        print(
+            "note: the real recordings are left out under --orient (their pairs' reference "
+            "is not turned with the clouds)"
+        )
+        real = []
     gmld = GmldDescriber(args.model, crop_radius=args.crop_radius or None)
     methods: dict[str, Describer] = {
         "gmld": averaged_over_yaws(gmld, args.yaw_average),
         "fpfh": FpfhDescriber(gmld),
     }
     balm = args.balm if args.balm.is_dir() else None
+    sets: list[tuple[str, pl.DataFrame, pl.DataFrame | None]] = [
+        (name, reorient(as_logged, args.orient), None)
+        for name, as_logged in data_sets(args.sim, balm)
+    ]
+    sets += real_sets(real, args.real_min_distance)
     print(
         "| data | method | estimator | pairs | recall | TE (m) | RE (deg) "
-        "| inlier ratio of the s best (0.6 m) | time (s) |"
+        "| inlier ratio of the s best (0.6 m) | time (s) | s / pair |"
     )
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|")
     tables = []
-    for name, as_logged in data_sets(args.sim, balm):
-        keyframes = reorient(as_logged, args.orient)
-        for method in args.methods.split(","):
-            summaries, rows = evaluate(
-                keyframes, methods[method], args.max_pairs, args.s, noise=args.noise, yaws=args.yaws
-            )
+    for name, keyframes, pairs in sets:
+        for method in chosen:
+            if method in GLOBAL:
+                summaries, rows = evaluate_global(
+                    keyframes, GLOBAL[method], args.max_pairs, noise=args.noise, pairs=pairs
+                )
+            else:
+                summaries, rows = evaluate(
+                    keyframes,
+                    methods[method],
+                    args.max_pairs,
+                    args.s,
+                    noise=args.noise,
+                    yaws=args.yaws,
+                    pairs=pairs,
+                )
             tables.append(rows.with_columns(data=pl.lit(name), method=pl.lit(method)))
             for estimator, r in summaries.items():
                 print(
                     f"| {name} | {method} | {estimator} | {r['pairs']} | "
                     f"{r['recall'] * 100:.1f} % | {_number(r['te'])} | {_number(r['re'])} | "
-                    f"{_percent(r['inlier_ratio'])} | {r['seconds']:.0f} |",
+                    f"{_percent(r['inlier_ratio'])} | {r['seconds']:.0f} | "
+                    f"{r['seconds_per_pair']:.2f} |",
                     flush=True,
                 )
     if args.pairs_out is not None and tables:
