@@ -23,6 +23,7 @@ import torch
 from torch import nn
 
 from gmld_logs.model.interfaces import BackboneOutput, Pyramid
+from gmld_logs.model.kpconv_kernel import KernelCorrelation, kernel_correlation, kernel_sums
 
 KERNEL_RATIO = 0.66  # kernel points (other than the centre) lie at this fraction of the radius
 
@@ -64,10 +65,16 @@ def _check_idx(name: str, idx: torch.Tensor, rows: int) -> None:
 
 
 class KPConv(nn.Module):
-    """Rigid kernel point convolution, normalised by the number of valid neighbours."""
+    """Rigid kernel point convolution, normalised by the number of valid neighbours.
+
+    Without gradients on float32 CPU tensors the correlations and the neighbour sums run as
+    numba kernels over the non-zero correlations only (:mod:`gmld_logs.model.kpconv_kernel`;
+    ``fused = False`` keeps the torch operators), equal to them to float rounding.
+    """
 
     kernel: torch.Tensor
     chunk_elements = 1 << 20  # correlation entries (queries x K x P) per chunk
+    fused = True
 
     def __init__(
         self,
@@ -91,6 +98,30 @@ class KPConv(nn.Module):
         """Queries per chunk: the (chunk, K, P) intermediates stay cache-sized, which is much
         faster on CPU than one large allocation per layer."""
         return max(1, self.chunk_elements // max(k * self.kernel_size, 1))
+
+    def fusable(self, feats: torch.Tensor) -> bool:
+        """Whether :meth:`forward` on ``feats`` takes the fused kernels (and a
+        :meth:`sparse_correlation`, not a :meth:`correlation`)."""
+        return (
+            self.fused
+            and not torch.is_grad_enabled()
+            and feats.device.type == "cpu"
+            and feats.dtype == torch.float32
+        )
+
+    def sparse_correlation(
+        self, query_points: torch.Tensor, support_points: torch.Tensor, neighbor_idx: torch.Tensor
+    ) -> KernelCorrelation:
+        """The non-zero kernel correlations for the fused kernels (CPU), shared as
+        :meth:`correlation`'s."""
+        _check_idx("neighbor_idx", neighbor_idx, query_points.shape[0])
+        return kernel_correlation(
+            query_points.detach().float().numpy(),
+            support_points.detach().float().numpy(),
+            neighbor_idx.numpy(),
+            self.kernel.numpy(),
+            self.sigma,
+        )
 
     def correlation(
         self, query_points: torch.Tensor, support_points: torch.Tensor, neighbor_idx: torch.Tensor
@@ -133,10 +164,11 @@ class KPConv(nn.Module):
         support_points: torch.Tensor,
         support_feats: torch.Tensor,
         neighbor_idx: torch.Tensor,
-        correlation: list[torch.Tensor] | None = None,
+        correlation: list[torch.Tensor] | KernelCorrelation | None = None,
     ) -> torch.Tensor:
         """``(Q, C_out)`` features at the query points (see the module's Shape section);
-        ``correlation`` may pass :meth:`correlation` of the same points and neighbours."""
+        ``correlation`` may pass :meth:`correlation` (or, where :meth:`fusable`,
+        :meth:`sparse_correlation`) of the same points and neighbours."""
         n_support = support_points.shape[0]
         if support_feats.shape != (n_support, self.in_channels):
             raise ValueError(
@@ -145,6 +177,21 @@ class KPConv(nn.Module):
             )
         _check_idx("neighbor_idx", neighbor_idx, query_points.shape[0])
         dtype = support_feats.dtype
+        if isinstance(correlation, KernelCorrelation) or (
+            correlation is None and self.fusable(support_feats)
+        ):
+            if correlation is None:
+                correlation = self.sparse_correlation(query_points, support_points, neighbor_idx)
+            if len(correlation.start) != query_points.shape[0] + 1:
+                raise ValueError(
+                    f"correlation of {len(correlation.start) - 1} queries; "
+                    f"{query_points.shape[0]} given"
+                )
+            sums = kernel_sums(correlation, support_feats.numpy())
+            flat = torch.from_numpy(sums).view(len(sums), self.kernel_size * self.in_channels)
+            return self._normalised(
+                flat @ self.weights.view(-1, self.out_channels), neighbor_idx, n_support
+            )
         if correlation is None:
             correlation = self.correlation(
                 query_points.to(dtype), support_points.to(dtype), neighbor_idx
@@ -165,9 +212,16 @@ class KPConv(nn.Module):
             outs.append(torch.bmm(corr.transpose(1, 2), gathered).reshape(len(corr), -1) @ weights)
         if not outs:
             return support_feats.new_zeros(0, self.out_channels)
-        out = outs[0] if len(outs) == 1 else torch.cat(outs)
+        return self._normalised(
+            outs[0] if len(outs) == 1 else torch.cat(outs), neighbor_idx, n_support
+        )
+
+    def _normalised(
+        self, out: torch.Tensor, neighbor_idx: torch.Tensor, n_support: int
+    ) -> torch.Tensor:
+        """The sums over each query's neighbours divided by their number (at least 1), biased."""
         valid = (neighbor_idx < n_support).sum(dim=1, keepdim=True).clamp(min=1)
-        out = out / valid.to(dtype)
+        out = out / valid.to(out.dtype)
         return out if self.bias is None else out + self.bias
 
 
@@ -184,10 +238,15 @@ class GroupNorm(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """``(N, C) -> (N, C)``."""
         n, c = x.shape
-        xg = x.view(n, self.groups, c // self.groups)
-        var, mean = torch.var_mean(xg, dim=(0, 2), unbiased=False, keepdim=True)
-        y = ((xg - mean) * torch.rsqrt(var + self.eps)).view(n, c)
-        return torch.addcmul(self.bias, y, self.weight)
+        per = c // self.groups
+        # two passes of column sums: var_mean over dims (0, 2) of (N, groups, per) reduces
+        # strided and is several times slower on the CPU
+        count = n * per
+        mean = x.sum(dim=0).view(self.groups, per).sum(dim=1) / count
+        centred = x.view(n, self.groups, per) - mean.view(1, self.groups, 1)
+        var = centred.square().sum(dim=0).sum(dim=1) / count
+        scale = self.weight.view(self.groups, per) * torch.rsqrt(var + self.eps).view(-1, 1)
+        return torch.addcmul(self.bias, centred.view(n, c), scale.view(c))
 
 
 class UnaryBlock(nn.Module):
@@ -227,7 +286,7 @@ class ConvBlock(nn.Module):
         s_points: torch.Tensor,
         s_feats: torch.Tensor,
         idx: torch.Tensor,
-        correlation: list[torch.Tensor] | None = None,
+        correlation: list[torch.Tensor] | KernelCorrelation | None = None,
     ) -> torch.Tensor:
         """``(Q, out_dim)`` features at ``q_points`` (``correlation``: see KPConv.forward)."""
         return self.act(self.norm(self.conv(q_points, s_points, s_feats, idx, correlation)))
@@ -287,7 +346,7 @@ class ResidualBlock(nn.Module):
         s_points: torch.Tensor,
         s_feats: torch.Tensor,
         idx: torch.Tensor,
-        correlation: list[torch.Tensor] | None = None,
+        correlation: list[torch.Tensor] | KernelCorrelation | None = None,
     ) -> torch.Tensor:
         """``(Q, out_dim)`` features at ``q_points`` (Q = S unless strided; ``correlation``:
         see KPConv.forward)."""
@@ -363,15 +422,26 @@ class KPConvFPN(nn.Module):
         x = feats
         for level, blocks in enumerate(self.encoder):
             p, nb = pts[level], pyramid.neighbors[level]
-            shared: list[tuple[KPConv, list[torch.Tensor]]] = []  # the stage's own correlations
+            # the stage's own correlations
+            shared: list[tuple[KPConv, list[torch.Tensor] | KernelCorrelation]] = []
             for j, block in enumerate(cast(nn.ModuleList, blocks)):
                 if level > 0 and j == 0:
                     x = block(p, pts[level - 1], x, pyramid.subsampling[level - 1])
                     continue
                 conv = cast(KPConv, block.conv)
-                corr = next((c for other, c in shared if _same_kernel(conv, other)), None)
+                fused = conv.fusable(x)
+                corr = next(
+                    (
+                        c
+                        for other, c in shared
+                        if _same_kernel(conv, other) and isinstance(c, KernelCorrelation) == fused
+                    ),
+                    None,
+                )
                 if corr is None:
-                    corr = conv.correlation(p, p, nb)
+                    corr = (
+                        conv.sparse_correlation(p, p, nb) if fused else conv.correlation(p, p, nb)
+                    )
                     shared.append((conv, corr))
                 x = block(p, p, x, nb, correlation=corr)
             skips.append(x)
