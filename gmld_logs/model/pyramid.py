@@ -1,7 +1,9 @@
 """Multi-stage grid subsampling and padded neighbour lists for the KPConv-FPN backbone.
 
-Built once per cloud with numpy/scipy (no gradients), then handed to the network as a
-:class:`~gmld_logs.model.interfaces.Pyramid` of torch tensors.
+Built once per cloud with numpy and numba (no gradients; the neighbour lists from a uniform grid
+per stage, :mod:`gmld_logs.model.grid_neighbors`), then handed to the network as a
+:class:`~gmld_logs.model.interfaces.Pyramid` of torch tensors. :func:`radius_neighbors` is the
+same search on scipy's cKDTree.
 
 Conventions (as in GeoTransformer's KITTI setup, ``geotransformer/utils/data.py``):
 
@@ -14,10 +16,10 @@ Conventions (as in GeoTransformer's KITTI setup, ``geotransformer/utils/data.py`
   ``subsampling[l]``: stage-``l`` points within the stage-``l`` radius of each stage-``l+1`` point;
   ``upsampling[l]``: the ``upsampling_limit`` nearest stage-``l+1`` points of each stage-``l`` point
   within twice the stage-``l`` radius (the decoder uses the nearest one, column 0);
-- every list is sorted nearest first, truncated at its limit (``neighbor_limits[l]`` for
-  ``neighbors[l]`` and ``subsampling[l]``) and padded with the support size ``N`` (one past the last
-  index; the consumer appends a shadow row before gathering). A query point is its own first
-  neighbour in ``neighbors[l]``.
+- every list is sorted nearest first (of equal distances, the first met by the grid search),
+  truncated at its limit (``neighbor_limits[l]`` for ``neighbors[l]`` and ``subsampling[l]``) and
+  padded with the support size ``N`` (one past the last index; the consumer appends a shadow row
+  before gathering). A query point is its own first neighbour in ``neighbors[l]``.
 
 Shape:
     points[l] (N_l, 3) float32; neighbors[l] (N_l, K_l) int64; subsampling[l] (N_{l+1}, K_l)
@@ -34,9 +36,11 @@ from numpy.typing import NDArray
 from scipy.spatial import cKDTree
 
 from gmld_logs.geometry.voxel import voxel_downsample
+from gmld_logs.model.grid_neighbors import SupportGrid
 from gmld_logs.model.interfaces import Pyramid
 
 RADIUS_FACTOR = 4.25  # KPConv convolution radius / voxel (method notes)
+RADIUS_SLACK = 1e-6  # relative: keeps points at exactly the radius (the bounds are strict)
 
 
 def grid_subsample(points: NDArray[np.floating], voxel: float) -> NDArray[np.float32]:
@@ -69,8 +73,7 @@ def radius_neighbors(
         return np.full((len(q), limit), len(s), dtype=np.int64)
     kd = cKDTree(s) if tree is None else tree
     # Missing neighbours come back as index len(s) (distance inf): exactly the padding convention.
-    # The small slack keeps points at exactly ``radius`` (the bound is strict).
-    _, idx = kd.query(q, k=limit, distance_upper_bound=radius * (1 + 1e-6), workers=-1)
+    _, idx = kd.query(q, k=limit, distance_upper_bound=radius * (1 + RADIUS_SLACK), workers=-1)
     return np.asarray(idx, dtype=np.int64).reshape(len(q), limit)
 
 
@@ -106,26 +109,18 @@ def build_pyramid(
     if len(neighbor_limits) != num_stages:
         raise ValueError(f"need {num_stages} neighbour limits, got {len(neighbor_limits)}")
     stages = _stage_points(pts, voxel, num_stages)
-    trees = [cKDTree(s.astype(np.float64)) for s in stages]
+    # one grid per stage, its cells as large as the stage's largest search radius (the
+    # upsampling lists of the stage below search twice that stage's radius: this one's)
+    bound = [radius_factor * voxel * 2**level * (1 + RADIUS_SLACK) for level in range(num_stages)]
+    grids = [SupportGrid(s, b) for s, b in zip(stages, bound, strict=True)]
     neighbors, subsampling, upsampling = [], [], []
     for level in range(num_stages):
-        radius = radius_factor * voxel * 2**level
         limit = int(neighbor_limits[level])
-        neighbors.append(
-            radius_neighbors(stages[level], stages[level], radius, limit, tree=trees[level])
-        )
+        neighbors.append(grids[level].neighbors(stages[level], bound[level], limit))
         if level + 1 < num_stages:
-            subsampling.append(
-                radius_neighbors(stages[level + 1], stages[level], radius, limit, tree=trees[level])
-            )
+            subsampling.append(grids[level].neighbors(stages[level + 1], bound[level], limit))
             upsampling.append(
-                radius_neighbors(
-                    stages[level],
-                    stages[level + 1],
-                    2 * radius,
-                    upsampling_limit,
-                    tree=trees[level + 1],
-                )
+                grids[level + 1].neighbors(stages[level], 2 * bound[level], upsampling_limit)
             )
     return Pyramid(
         points=[torch.from_numpy(s) for s in stages],
