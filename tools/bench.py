@@ -76,8 +76,8 @@ def _sessions(root: str, n: int) -> tuple[str, ...]:
 
 def _lattice_cases() -> tuple[Case, ...]:
     """Lattice worlds (blocks that repeat exactly) with one disjoint session that overlaps no
-    other: each layout on a development seed (4xx, to tune on) and a test seed (5xx, kept for
-    the final figures)."""
+    other: each layout on a development seed (4xx, to tune on) and a test seed (6xx, kept for
+    the final figures; the 5xx seeds guided development and are not used)."""
     common = ("--world", "lattice", "--trajectory", "procedural", "--disjoint-sessions", "1")
     chain = ("--sessions", "3", "--procedural-length", "300", "--overlap", "40")
     layouts = {  # name: (title, simulate arguments, sessions incl. the disjoint one, seed - 400)
@@ -104,8 +104,8 @@ def _lattice_cases() -> tuple[Case, ...]:
     }  # fmt: skip
     cases = []
     for name, (what, args, n, k) in layouts.items():
-        for variant, seed in (("dev", 400 + k), ("test", 500 + k)):
-            root = f"data/bench/{name}-{variant}"
+        for variant, seed in (("dev", 400 + k), ("test", 600 + k)):
+            root = f"data/bench/{name}-{seed}"
             use = {"dev": "for development", "test": "kept for the final figures"}[variant]
             cases.append(
                 Case(

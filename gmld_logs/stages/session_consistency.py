@@ -19,6 +19,11 @@ sessions together can:
    place it elsewhere (``s2``); unless ``s1 >= ambiguity_ratio * s2`` the session is left out of
    the map and reported as ambiguous, with its hypotheses. The least clear session goes first,
    then the selection is made again without it.
+4. **Repetition.** A pair with two strong placements that disagree (the second at least
+   ``min_support`` loop closures and more than ``1 / ambiguity_ratio`` of the first) shows that
+   the world there repeats. A session placed a whole number of periods away agrees with every
+   placement made the same way, so cycles cannot refute it: no placement is made among the
+   sessions that strong placements tie to such a pair (they are reported as ambiguous).
 
 Hypotheses smaller than ``min_support`` loop closures are never chosen. Everything here works on
 arrays; reading the work directory is the caller's job (:mod:`gmld_logs.stages.merge`).
@@ -418,27 +423,31 @@ def _aliased_sessions(
     return out
 
 
-def _without_unconfirmed_bridges(
-    chosen: set[int], hyps: Sequence[Hypothesis], aliased: set[str]
-) -> set[int]:
-    """The chosen placements less those that touch an aliased session and that no consistent
-    cycle confirms (bridges of the chosen graph): where a pair nearby has two strong placements,
-    a placement that nothing else confirms may be one of the look-alikes too."""
-    kept = set(chosen)
-    while True:
-        graph = _Graph(hyps, kept)
-        drop = set()
-        for h in kept:
-            if not aliased & set(hyps[h].pair):
-                continue
-            graph.remove(h)
-            a, b = hyps[h].pair
-            if graph.path(a, b) is None:  # a bridge: nothing but h relates a and b
-                drop.add(h)
-            graph.add(h)
-        if not drop:
-            return kept
-        kept -= drop
+def _repeating_region(
+    hyps: Sequence[Hypothesis], aliased: set[str], cfg: SessionConsistencyConfig
+) -> set[str]:
+    """Sessions that placements with at least ``min_support`` loop closures tie, directly or
+    through others, to a session of a contested pair.
+
+    A contested pair shows that the world there repeats: the same scans fit two places. A
+    session placed at a whole number of periods from where it is agrees with every other
+    placement made the same way, so no cycle can refute it; in a region where repetition has
+    been seen, placements are therefore not trusted at all."""
+    adj: dict[str, set[str]] = {}
+    for h in hyps:
+        if h.support >= cfg.min_support:
+            a, b = h.pair
+            adj.setdefault(a, set()).add(b)
+            adj.setdefault(b, set()).add(a)
+    region = set(aliased)
+    frontier = list(aliased)
+    while frontier:
+        s = frontier.pop()
+        for t in adj.get(s, ()):
+            if t not in region:
+                region.add(t)
+                frontier.append(t)
+    return region
 
 
 def select_placements(
@@ -472,16 +481,16 @@ def select_placements(
             reasons[h] = AMBIGUOUS
         allowed = [h for h in allowed if worst.session not in hyps[h].pair]
     chosen, complete = _Selector(hyps, test, cfg.max_search_steps).select(allowed)
-    aliased = _aliased_sessions(hyps, test, cfg)
-    chosen_set = _without_unconfirmed_bridges(set(chosen), hyps, aliased)
-    for h in set(chosen) - chosen_set:
-        reasons[h] = AMBIGUOUS
+    repeating = _repeating_region(hyps, _aliased_sessions(hyps, test, cfg), cfg)
+    chosen_set = {h for h in chosen if not repeating & set(hyps[h].pair)}
     chosen_pairs = {hyps[h].pair for h in chosen_set}
     for h in allowed:
-        if h not in chosen_set:  # beaten within its pair, or by other pairs' loop closures
+        if repeating & set(hyps[h].pair):
+            reasons[h] = AMBIGUOUS
+        elif h not in chosen_set:  # beaten within its pair, or by other pairs' loop closures
             reasons[h] = CONSISTENCY if hyps[h].pair in chosen_pairs else CROSS_SESSION
     placed = {s for h in chosen_set for s in hyps[h].pair}
-    refused = {s for h in set(chosen) - chosen_set for s in hyps[h].pair}
+    refused = {s for h, why in reasons.items() if why == AMBIGUOUS for s in hyps[h].pair}
     for s, v in pending.items():
         if s in placed:
             verdicts[s] = v

@@ -156,6 +156,22 @@ def test_two_equally_supported_placements_of_a_pair_are_ambiguous() -> None:
     assert sel.sessions["b"].competitor == weak.support
 
 
+def test_no_placement_is_made_where_a_contested_pair_shows_the_world_repeats() -> None:
+    """a-b has two strong placements 30 m apart: the world repeats there. c is tied to b by a
+    placement that nothing contests, but it could be a whole period off as well: it is refused
+    too, while without the contest it is placed."""
+    w = World()
+    contested = [w.hypothesis("a", "b", 0), w.hypothesis("a", "b", 1, shift=(-30.0, 0.0))]
+    tie = w.hypothesis("b", "c", 0)
+    sel = select_placements([*contested, tie], w.odometry, NOISE, CFG)
+    assert sel.chosen == []
+    assert sel.reasons[2] == AMBIGUOUS
+    assert sel.sessions["c"].state == AMBIGUOUS
+    sel = select_placements([contested[0], tie], w.odometry, NOISE, CFG)
+    assert sel.chosen == [0, 1]
+    assert sel.sessions["c"].state == "placed"
+
+
 def test_a_true_placement_split_in_two_sets_is_kept_whole() -> None:
     """Two sets of one pair that agree (PCM split one true overlap) are both chosen."""
     w = World()
