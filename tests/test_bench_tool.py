@@ -142,7 +142,7 @@ def test_lattice_cases_pair_dev_and_test_seeds_and_lay_out_as_titled(
         assert main(["simulate", *args]) == 0
         options = seen[-1]
         dev = name.endswith("-dev")
-        assert (400 <= options.seed < 410) if dev else (500 <= options.seed < 510)
+        assert (400 <= options.seed < 410) if dev else (600 <= options.seed < 610)
         assert ("DEV" in case.title) == dev and f"seed {options.seed}" in case.title
         seeds[name] = options.seed
         out = args[args.index("-o") + 1]
