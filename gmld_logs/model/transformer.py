@@ -373,6 +373,9 @@ class GeometricEmbedding(nn.Module):
         self.chunk_pairs, self.use_checkpoint = chunk_pairs, use_checkpoint
         self.lookup_table, self.table_step, self.table_size = lookup_table, table_step, table_size
         self.fused = fused
+        # each term's table for the weights of ``_table_key``, by (term, rows, step): see _block
+        self._table_cache: dict[tuple[Any, ...], torch.Tensor] = {}
+        self._table_key: tuple[Any, ...] = ()
         self.proj_e = nn.Linear(self.sin_dim, dim)
         self.proj_a = nn.Linear(self.sin_dim, dim)
         self.proj_m = nn.Linear(self.sin_dim, dim) if use_plane else None
@@ -453,25 +456,52 @@ class GeometricEmbedding(nn.Module):
             terms += [(self.proj_m, self.beta_m), (self.proj_n, self.beta_n)]
         return terms
 
+    def _block(self, key: tuple[Any, ...], make: Callable[[], torch.Tensor]) -> torch.Tensor:
+        """One term's table (no gradients), kept between calls: the same weights (the
+        parameters' storage and in-place version: an optimiser step or a load changes it),
+        dtype, device and grid give the same table. The Mahalanobis table alone has
+        ``table_size`` rows (34 ms of CPU a call to evaluate, with the others, on one thread).
+        At most 64 tables are kept (a cloud of another extent needs another Euclidean one).
+        Weights written through ``.data`` (which bumps no version) are not seen."""
+        weights = tuple((p.data_ptr(), p._version, p.dtype, p.device) for p in self.parameters())
+        if weights != self._table_key or len(self._table_cache) >= 64:
+            self._table_cache.clear()
+            self._table_key = weights
+        table = self._table_cache.get(key)
+        if table is None:
+            table = self._table_cache[key] = make()
+        return table
+
     def _tables(self, pair_grids: list[_Grid], angle_grid: _Grid) -> _Tables:
         """The tables of the pair terms (stacked) and of the triplet angle, evaluated in float64;
         all biases are folded into the latter (every pair takes one max of it). With gradients
         on, also what :class:`_TableLookup` needs to send them to the projections."""
         s, terms = self.sin_dim, self._pair_terms()
         ref = self.proj_e.weight
+        bias = torch.stack([self.proj_a.bias, *(proj.bias for proj, _ in terms)]).sum(dim=0)
+
+        def pair_table(proj: nn.Linear, beta: float, grid: _Grid) -> Callable[[], torch.Tensor]:
+            sins = partial(_grid_sins, beta, grid.step, grid.rows, s, ref)
+            return lambda: (sins() @ proj.weight.double().T).to(ref.dtype)
+
+        def angle_table() -> torch.Tensor:
+            sins = _grid_sins(1.0 / self.sigma_a, angle_grid.step, angle_grid.rows, s, ref)
+            return (sins @ self.proj_a.weight.double().T + bias.double()).to(ref.dtype)
+
+        with torch.no_grad():
+            blocks = [
+                self._block(("pair", t, grid.rows, grid.step), pair_table(proj, beta, grid))
+                for t, ((proj, beta), grid) in enumerate(zip(terms, pair_grids, strict=True))
+            ]
+            pair = torch.cat(blocks)
+            angle = self._block(("angle", angle_grid.rows, angle_grid.step), angle_table)
+        if not torch.is_grad_enabled():
+            return _Tables(pair, angle, None, None, None, None)
         sins = [
             _grid_sins(beta, grid.step, grid.rows, s, ref)
             for (_, beta), grid in zip(terms, pair_grids, strict=True)
         ]
         sins_a = _grid_sins(1.0 / self.sigma_a, angle_grid.step, angle_grid.rows, s, ref)
-        bias = torch.stack([self.proj_a.bias, *(proj.bias for proj, _ in terms)]).sum(dim=0)
-        with torch.no_grad():
-            pair = torch.cat(
-                [x @ proj.weight.double().T for x, (proj, _) in zip(sins, terms, strict=True)]
-            ).to(ref.dtype)
-            angle = (sins_a @ self.proj_a.weight.double().T + bias.double()).to(ref.dtype)
-        if not torch.is_grad_enabled():
-            return _Tables(pair, angle, None, None, None, None)
         pair_sins = ref.new_zeros((pair.shape[0], len(terms) * s))
         for t, (x, grid) in enumerate(zip(sins, pair_grids, strict=True)):
             pair_sins[grid.offset : grid.offset + grid.rows, t * s : (t + 1) * s] = x
