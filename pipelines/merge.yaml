@@ -83,6 +83,7 @@ merge:
     gnc_probability: 0.99  # A loop closure is an inlier while its whitened error is below the chi-square quantile of this probability (6 dof).
     min_weight: 0.5  # Loop closures the robust optimisation weighs below this are rejected.
     bend_t: 0.5  # Flag a session whose relative motion between two consecutive keyframes the merge changed by more than this (m).
+    contest_support: 1  # Loop closures each of two disagreeing placements of one pair needs for the pair to count as contested (the world there repeats).
     bend_r_deg: 2.0  # The same for the rotation (deg).
     loop_kernel: huber  # Robust kernel on loop-closure factors in the final solves.
     loop_kernel_width: 3.0  # Kernel width in whitened units (sigmas).

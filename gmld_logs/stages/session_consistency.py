@@ -19,8 +19,9 @@ sessions together can:
    place it elsewhere (``s2``); unless ``s1 >= ambiguity_ratio * s2`` the session is left out of
    the map and reported as ambiguous, with its hypotheses. The least clear session goes first,
    then the selection is made again without it.
-4. **Repetition.** A pair with two strong placements that disagree (the second at least
-   ``min_support`` loop closures and more than ``1 / ambiguity_ratio`` of the first) shows that
+4. **Repetition.** A pair with two placements that disagree, neither outweighing the other
+   ``ambiguity_ratio`` times (each of at least ``contest_support`` loop closures, one by
+   default: two single verified registrations that contradict each other count), shows that
    the world there repeats. A session placed a whole number of periods away agrees with every
    placement made the same way, so cycles cannot refute it: no placement is made among the
    sessions that strong placements tie to such a pair (they are reported as ambiguous).
@@ -70,6 +71,12 @@ class SessionConsistencyConfig(BaseModel):
         3, ge=1, le=10, description="Consistent sets (placements) kept per session pair."
     )
     min_support: int = Field(2, ge=1, description="Loop closures a placement needs to be chosen.")
+    contest_support: int = Field(
+        1,
+        ge=1,
+        description="Loop closures each of two disagreeing placements of one pair needs for the "
+        "pair to count as contested (the world there repeats).",
+    )
     ambiguity_ratio: float = Field(
         3.0,
         ge=1.0,
@@ -406,11 +413,11 @@ def _aliased_sessions(
     hyps: Sequence[Hypothesis], test: _CycleTest, cfg: SessionConsistencyConfig
 ) -> set[str]:
     """Sessions of a contested pair: two placements of the pair that disagree, the second
-    with at least ``min_support`` loop closures and more than ``1 / ambiguity_ratio`` of the
-    first's (whether or not the ambiguity check refused a session over it)."""
+    with at least ``contest_support`` loop closures and more than ``1 / ambiguity_ratio`` of
+    the first's (whether or not the ambiguity check refused a session over it)."""
     by_pair: dict[Pair, list[int]] = {}
     for k, h in enumerate(hyps):
-        if h.support >= cfg.min_support:
+        if h.support >= cfg.contest_support:
             by_pair.setdefault(h.pair, []).append(k)
     out: set[str] = set()
     for pair, members in by_pair.items():

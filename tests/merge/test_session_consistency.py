@@ -172,6 +172,22 @@ def test_no_placement_is_made_where_a_contested_pair_shows_the_world_repeats() -
     assert sel.sessions["c"].state == "placed"
 
 
+def test_two_single_loop_closures_that_disagree_also_show_repetition() -> None:
+    """a-b has one loop closure at the truth and two at a 30 m shift (a few verified
+    registrations that contradict each other): a-c and b-c, strong and consistent, are not
+    trusted."""
+    w = World()
+    single = [
+        w.hypothesis("a", "b", 0, every=100),
+        w.hypothesis("a", "b", 1, shift=(-30.0, 0.0), every=100),
+    ]
+    assert [h.support for h in single] == [1, 2]
+    strong = [w.hypothesis("a", "c", 0), w.hypothesis("b", "c", 0)]
+    sel = select_placements([*single, *strong], w.odometry, NOISE, CFG)
+    assert sel.chosen == []
+    assert all(sel.sessions[s].state == AMBIGUOUS for s in "abc")
+
+
 def test_a_true_placement_split_in_two_sets_is_kept_whole() -> None:
     """Two sets of one pair that agree (PCM split one true overlap) are both chosen."""
     w = World()
