@@ -1,4 +1,4 @@
-"""tools/make_log_training_data.py and tools/region_overlap.py on a generated log."""
+"""tools/make_log_training_data.py on a generated log."""
 
 from __future__ import annotations
 
@@ -55,12 +55,9 @@ def test_two_regions_of_one_log(tmp_path: Path) -> None:
         tmp_path / "east",
     )
     assert east.returncode == 0, east.stderr
-
-    overlap = _tool("region_overlap.py", tmp_path / "west", tmp_path / "east")
-    assert overlap.returncode == 0, overlap.stderr
-    row = overlap.stdout.strip().splitlines()[-1].strip("|").split("|")
-    assert int(row[0]) == (t[:, 0] > cut).sum()
-    assert 0.0 <= float(row[1]) <= 1.0 and float(row[5]) > 0.0
+    assert east.stdout.strip().endswith(
+        f"10 keyframes, {(t[:, 0] > cut).sum()} of them with ground truth"
+    )
 
     again = _tool("make_log_training_data.py", path, "--truth", truth, "--out", tmp_path / "west")
     assert again.returncode == 2
