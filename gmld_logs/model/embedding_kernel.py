@@ -155,7 +155,7 @@ def _phase(phase: np.float32, r: np.float32, freq: np.float32) -> np.float32:
     return phase + r * freq
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True, cache=True, nogil=True)
 def _embed(
     points: NDArray[np.float32],
     cov6: NDArray[np.float32],

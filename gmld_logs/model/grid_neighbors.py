@@ -83,7 +83,7 @@ class SupportGrid:
         return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _neighbors(
     queries: NDArray[np.float64],
     points: NDArray[np.float64],

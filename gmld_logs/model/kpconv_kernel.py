@@ -29,6 +29,11 @@ from numpy.typing import NDArray
 
 __all__ = ["KernelCorrelation", "kernel_correlation", "kernel_sums"]
 
+# index of a power of two below 2**32 from its de Bruijn product (the lowest set bit of a mask)
+_BIT_INDEX = np.zeros(32, np.int64)
+for _bit in range(32):
+    _BIT_INDEX[(((1 << _bit) * 0x077CB531) & 0xFFFFFFFF) >> 27] = _bit
+
 
 class KernelCorrelation(NamedTuple):
     """The non-zero correlations of every query's neighbours with the kernel points: those of
@@ -90,7 +95,7 @@ def kernel_sums(corr: KernelCorrelation, feats: NDArray[np.float32]) -> NDArray[
     return out
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _count(
     query: NDArray[np.float32],
     support: NDArray[np.float32],
@@ -123,7 +128,7 @@ def _count(
         counts[q] = found
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _fill(
     query: NDArray[np.float32],
     support: NDArray[np.float32],
@@ -139,7 +144,6 @@ def _fill(
     """The entries of the pairs :func:`_count` marked, with their weights (a weight that
     rounds to 0 is kept: it adds nothing)."""
     n_query, k = neighbor_idx.shape
-    n_kernel = kern.shape[1]
     for q in range(n_query):
         e = start[q]
         for n in range(k):
@@ -150,15 +154,17 @@ def _fill(
             rx = support[j, 0] - query[q, 0]
             ry = support[j, 1] - query[q, 1]
             rz = support[j, 2] - query[q, 2]
-            for p in range(n_kernel):
-                if mask & (1 << p):
-                    dx, dy, dz = rx - kern[0, p], ry - kern[1, p], rz - kern[2, p]
-                    w = np.float32(1.0) - np.sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma
-                    support_of[e], kernel_of[e], weight[e] = j, p, max(w, np.float32(0.0))
-                    e += 1
+            while mask:  # the set bits, lowest first
+                low = mask & -mask
+                p = _BIT_INDEX[((low * 0x077CB531) & 0xFFFFFFFF) >> 27]
+                mask ^= low
+                dx, dy, dz = rx - kern[0, p], ry - kern[1, p], rz - kern[2, p]
+                w = np.float32(1.0) - np.sqrt(dx * dx + dy * dy + dz * dz) * inv_sigma
+                support_of[e], kernel_of[e], weight[e] = j, p, max(w, np.float32(0.0))
+                e += 1
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _sums(
     start: NDArray[np.int64],
     support_of: NDArray[np.int32],
