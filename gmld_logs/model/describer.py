@@ -32,18 +32,39 @@ def default_weights() -> Path:
     return Path(str(files("gmld_logs.weights") / DEFAULT_WEIGHTS))
 
 
+def resolve_device(device: str) -> str:
+    """The torch device that ``describe.device`` names: ``auto`` (a CUDA device where torch sees
+    one, else the CPU), ``cpu``, ``cuda`` or ``cuda:N``. A CUDA device that torch does not see is
+    a :class:`ConfigError`, never the CPU instead."""
+    if device == "auto":
+        return "cuda" if torch.cuda.is_available() else "cpu"
+    try:
+        kind = torch.device(device).type
+    except RuntimeError:
+        kind = ""
+    if kind not in ("cpu", "cuda"):
+        raise ConfigError(f"device {device!r}: choose auto, cpu, cuda or cuda:N")
+    if kind == "cuda" and not torch.cuda.is_available():
+        raise ConfigError(
+            f"device {device}: this torch ({torch.__version__}) sees no CUDA device; use "
+            "--device cpu (or auto), or install a CUDA build of torch"
+        )
+    if kind == "cuda" and torch.device(device).index is not None:
+        index, count = torch.device(device).index, torch.cuda.device_count()
+        if index >= count:
+            raise ConfigError(f"device {device}: torch sees {count} CUDA device(s)")
+    return device
+
+
 def load_weights(path: Path, device: str = "cpu") -> tuple[GmldNet, dict[str, Any]]:
-    """Model (strict load, eval mode) and the file's card."""
+    """Model (strict load, eval mode) and the file's card, on ``device`` (see
+    :func:`resolve_device`)."""
     if not path.is_file():
         raise ConfigError(
             f"{path}: no such weights file; train one with `gmld train` or pass "
             "--model to a weights file"
         )
-    if torch.device(device).type == "cuda" and not torch.cuda.is_available():
-        raise ConfigError(
-            f"device {device}: this torch ({torch.__version__}) sees no CUDA device; use "
-            "--device cpu, or install a CUDA build of torch"
-        )
+    device = resolve_device(device)
     try:
         state = torch.load(path, map_location=device, weights_only=False)
         model = GmldNet(ModelConfig(**state["model_config"]))
@@ -99,6 +120,10 @@ class GmldDescriber:
     model sees them; ``"training"`` takes the radius the weights were trained with (their
     card's ``config.crop_radius``; all points when the card names none). The radius is part of
     ``model_id``, so a work directory described with another radius is described again.
+
+    ``device``: ``auto``, ``cpu``, ``cuda`` or ``cuda:N`` (:func:`resolve_device`; the resolved
+    one is :attr:`device`). On a CUDA device the model runs there; the crop, voxelisation and
+    neighbour pyramid stay on the CPU (``describe.batch`` prepares keyframes ahead of it).
     """
 
     method = "gmld"
@@ -114,6 +139,7 @@ class GmldDescriber:
             raise ConfigError(f"describe crop radius {crop_radius!r}: a distance (m) or 'training'")
         if isinstance(crop_radius, float | int) and not crop_radius > 0:
             raise ConfigError(f"describe crop radius {crop_radius}: must be positive (metres)")
+        device = resolve_device(device)
         self.model, self.card = load_weights(path, device)
         radius: float | None
         if isinstance(crop_radius, str):  # "training"

@@ -18,7 +18,7 @@ import multiprocessing
 import os
 from concurrent.futures import Future, ProcessPoolExecutor
 from concurrent.futures.process import BrokenProcessPool
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import TracebackType
 from typing import Literal
@@ -76,15 +76,18 @@ class DescribeWorkers:
     """A pool of ``workers`` describe processes with ``threads`` torch threads each."""
 
     def __init__(self, spec: DescriberSpec, workers: int, threads: int = 1) -> None:
+        from gmld_logs.model.describer import resolve_device
+
         if workers < 2:
             raise ConfigError(f"describe workers {workers}: a pool needs at least 2")
-        if spec.device != "cpu":
+        device = resolve_device(spec.device) if spec.device == "auto" else spec.device
+        if device != "cpu":
             raise ConfigError(
-                f"describe workers {workers} on {spec.device}: worker processes are for the "
-                "CPU; set describe.workers to 1 on a GPU"
+                f"describe workers {workers} on {device} (device {spec.device}): worker "
+                "processes are for the CPU; set describe.workers to 1 on a GPU"
             )
         self.workers = workers
-        self.spec = spec
+        self.spec = replace(spec, device=device)
         self.threads = threads
         self._pool: ProcessPoolExecutor | None = None  # started on the first keyframe
         self._saved_env: str | None = None
