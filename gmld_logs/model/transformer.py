@@ -790,9 +790,12 @@ class GeometricSelfAttention(nn.Module):
         parts = []
         for r0 in range(0, n, rows):  # blocks of query rows: the (h, rows, Ns) logits stay small
             r1 = min(n, r0 + rows)
-            geo = torch.bmm(qe[r0:r1], embedding[r0:r1].transpose(1, 2))  # (rows, h, Ns)
-            logits = torch.baddbmm(geo.transpose(0, 1), q[:, r0:r1], k)  # (h, rows, Ns)
-            parts.append(torch.bmm(torch.softmax(logits, dim=-1), v))  # (h, rows, dh)
+            logits = torch.bmm(qe[r0:r1], embedding[r0:r1].transpose(1, 2))  # (rows, h, Ns)
+            # q_i . k_j added in place through the (h, rows, Ns) view, so no (h, rows, Ns) copy
+            # of the geometric logits; the softmax runs on the contiguous (rows, h, Ns) block
+            logits.transpose(0, 1).baddbmm_(q[:, r0:r1], k)
+            attention = torch.softmax(logits, dim=-1).transpose(0, 1)  # (h, rows, Ns)
+            parts.append(torch.bmm(attention, v))  # (h, rows, dh)
         o = torch.cat(parts, dim=1).transpose(0, 1).reshape(n, self.dim)
         x = self.norm1(feats + self.out(o))
         return self.norm2(x + self.ffn(x))
