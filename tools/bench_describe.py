@@ -17,9 +17,10 @@ keyframes run inside :func:`gmld_logs.memory.kept_heap`, as in the describe stag
 ``--default-heap`` leaves glibc's defaults (page faults: see the printed minor faults).
 ``--stage-batches 1,2,4`` then times the whole describe stage on the same keyframes for each
 ``--batch`` value (``--rounds`` passes, alternating), and ``--stage-workers 1,2`` for each
-``describe.workers`` value (worker processes sharing ``--threads``); both include decoding the
-clouds, the Scan Context table and writing Parquet. ``--yaw-average K`` times the describer
-of ``describe.yaw_average: K`` (K passes of the model over each keyframe, then the average).
+``describe.workers`` value (worker processes sharing ``--threads``, started and warmed up
+before the clock); both include decoding the clouds, the Scan Context table and writing
+Parquet. ``--yaw-average K`` times the describer of ``describe.yaw_average: K`` (K passes of
+the model over each keyframe, then the average).
 """
 
 from __future__ import annotations
@@ -166,7 +167,7 @@ def run(args: argparse.Namespace, tmp: Path) -> None:
     if args.stage_workers:
         spec = DescriberSpec("gmld", args.model, args.device, args.crop_radius or None)
         workers = [int(w) for w in args.stage_workers.split(",")]
-        worker_times(tmp, describer, spec, workers, args.rounds, len(clouds))
+        worker_times(tmp, describer, spec, workers, args.rounds, len(clouds), clouds[0])
     print(f"load averages at the end {_load()}")
 
 
@@ -276,20 +277,26 @@ def worker_times(
     workers: list[int],
     rounds: int,
     keyframes: int,
+    warm_up: np.ndarray,
 ) -> None:
     """Seconds per keyframe of `describe_session` with each ``describe.workers`` value (1: this
-    process; the pool's start-up and model loading are counted), ``rounds`` times alternating."""
+    process), ``rounds`` times alternating; a pool's processes are started and have described
+    ``warm_up`` once each before the clock starts (start-up is not counted)."""
     seconds: dict[int, list[float]] = {w: [] for w in workers}
     reference = None
     for r in range(rounds):
         for w in workers:
             work = tmp / f"workers-{r}-{w}"
             shutil.copytree(tmp / "work", work)
-            t0 = time.perf_counter()
             if w == 1:
+                t0 = time.perf_counter()
                 describe_session(work, "session_0", describer)
             else:
                 with DescribeWorkers.sharing_threads(spec, w) as pool:
+                    # start every worker and load its model before the clock
+                    for job in [pool.submit(warm_up) for _ in range(w)]:
+                        job.result()
+                    t0 = time.perf_counter()
                     describe_session(work, "session_0", describer, workers=pool)
             seconds[w].append((time.perf_counter() - t0) / keyframes)
             reference = _same_descriptions(work, reference, f"workers {w}")
