@@ -3,7 +3,7 @@
 Usage: .venv/bin/python tools/descriptor_diagnostics.py [--model PATH] [--sim data/val ...]
        [--balm DIR] [--max-pairs 30] [--level none|truth] [--features descriptors|backbone]
        [--by range|variation|turn] [--gap D]
-Takes `tools/eval_registration.py`'s pairs (within 5 m, the same sample) and prints per data set,
+Takes `gmld eval registration`'s pairs (within 5 m, the same sample) and prints per data set,
 as a Markdown table: keypoints per cloud; repeatability (share of the first cloud's keypoints
 with a keypoint of the second within 0.6 m under the true pose); precision (of those, the share
 whose descriptor nearest neighbour lies within 0.6 m of the true position); mutual nearest
@@ -34,10 +34,11 @@ from pathlib import Path
 import numpy as np
 import polars as pl
 import torch
-from eval_registration import add_data_options, benchmark_pairs, data_sets, sample_pairs
+from data_options import add_data_options
 from scipy.spatial import cKDTree
 from torch.nn import functional
 
+from gmld_logs.benchmarks.registration_data import benchmark_pairs, data_sets, sample_pairs
 from gmld_logs.geometry.se3 import transform_points
 from gmld_logs.geometry.voxel import voxel_downsample
 from gmld_logs.model.describer import GmldDescriber

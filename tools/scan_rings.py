@@ -17,9 +17,10 @@ from __future__ import annotations
 import argparse
 
 import numpy as np
-from eval_registration import add_data_options, data_sets
+from data_options import add_data_options
 from scipy.signal import find_peaks
 
+from gmld_logs.benchmarks.registration_data import data_sets
 from gmld_logs.model.pairs import clouds_of
 
 BIN_DEG = 0.1

@@ -22,8 +22,10 @@ from gmld_logs.cli import (
     inspect_cmd,
     merge_cmd,
     model_cmd,
+    registration_cmd,
     simulate_cmd,
 )
+from gmld_logs.cli.default_group import DefaultCommandGroup
 from gmld_logs.errors import GmldError
 
 app = typer.Typer(
@@ -39,7 +41,16 @@ app.command("simulate")(simulate_cmd.simulate)
 app.command("train")(model_cmd.train)
 app.command("describe")(model_cmd.describe)
 app.command("merge")(merge_cmd.merge)
-app.command("eval")(eval_cmd.evaluate)
+eval_app = typer.Typer(
+    cls=DefaultCommandGroup,
+    help="Evaluate a merge against ground truth (gmld eval OUT --truth T, i.e. gmld eval merge), "
+    "registration from descriptors alone, or compare two registration runs.",
+    no_args_is_help=True,
+)
+eval_app.command("merge")(eval_cmd.evaluate)
+eval_app.command("registration")(registration_cmd.registration)
+eval_app.command("compare")(registration_cmd.compare)
+app.add_typer(eval_app, name="eval")
 app.command("demo")(demo_cmd.demo)
 
 INTERNAL_ERROR = 70

@@ -25,6 +25,7 @@ import numpy as np
 import polars as pl
 from numpy.typing import NDArray
 
+from gmld_logs.errors import LogContentError
 from gmld_logs.geometry import se3
 from gmld_logs.geometry.gicp import GicpCloud, gicp_align, preprocess
 from gmld_logs.geometry.se3 import rotation_angle
@@ -45,7 +46,9 @@ def read_clouds(path: Path) -> list[F32]:
     with open_log(path) as source:
         topics = [t.name for t in source.info().topics if t.msgtype == CLOUD]
         if len(topics) != 1:
-            raise SystemExit(f"{path}: {len(topics)} PointCloud2 topics; a raw recording has one")
+            raise LogContentError(
+                f"{path}: {len(topics)} PointCloud2 topics; a raw recording has exactly one"
+            )
         return [
             np.asarray(decode_pointcloud2(source.decode(m)).xyz, np.float32)
             for m in source.messages(topics)

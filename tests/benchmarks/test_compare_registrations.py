@@ -1,22 +1,15 @@
-"""tools/compare_registrations.py: pair-by-pair comparison of two registration runs."""
+"""Pair-by-pair comparison of two registration runs, and ``gmld eval compare``."""
 
 from __future__ import annotations
 
-import importlib
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import polars as pl
 import pytest
 
-TOOLS = Path(__file__).resolve().parents[1] / "tools"
-
-
-@pytest.fixture
-def tool(monkeypatch: pytest.MonkeyPatch) -> ModuleType:
-    monkeypatch.syspath_prepend(str(TOOLS))
-    return importlib.import_module("compare_registrations")
+from gmld_logs.benchmarks.compare import compare, mcnemar_p
+from gmld_logs.cli.main import main
+from gmld_logs.errors import ConfigError
 
 
 def _rows(registered: list[bool], data: str = "BALM (real)") -> pl.DataFrame:
@@ -35,50 +28,49 @@ def _rows(registered: list[bool], data: str = "BALM (real)") -> pl.DataFrame:
     )
 
 
-def test_counts_the_discordant_pairs_and_their_exact_p_value(tool: ModuleType) -> None:
+def test_counts_the_discordant_pairs_and_their_exact_p_value() -> None:
     a = _rows([True] * 8 + [False] * 2)
     b = _rows([True, True] + [False] * 7 + [True])
-    row = tool.compare(a, b).row(0, named=True)
+    row = compare(a, b).row(0, named=True)
     assert (row["pairs"], row["only_a"], row["only_b"]) == (10, 6, 1)
     assert row["recall_a"] == pytest.approx(0.8) and row["recall_b"] == pytest.approx(0.3)
     assert row["p_value"] == pytest.approx(16 / 128)  # 2 * P(X <= 1), X ~ Bin(7, 1/2)
 
 
-def test_no_discordant_pairs_is_no_evidence(tool: ModuleType) -> None:
+def test_no_discordant_pairs_is_no_evidence() -> None:
     same = _rows([True, False, True])
-    assert tool.compare(same, same)["p_value"].to_list() == [1.0]
-    assert tool.mcnemar_p(0, 0) == 1.0
-    assert tool.mcnemar_p(5, 5) == 1.0
+    assert compare(same, same)["p_value"].to_list() == [1.0]
+    assert mcnemar_p(0, 0) == 1.0
+    assert mcnemar_p(5, 5) == 1.0
 
 
-def test_groups_are_kept_apart(tool: ModuleType) -> None:
+def test_groups_are_kept_apart() -> None:
     a = pl.concat([_rows([True] * 4, "sim a"), _rows([False] * 4, "sim b")])
     b = pl.concat([_rows([False] * 4, "sim a"), _rows([False] * 4, "sim b")])
-    out = tool.compare(a, b)
+    out = compare(a, b)
     assert out["data"].to_list() == ["sim a", "sim b"]
     assert out["only_a"].to_list() == [4, 0]
 
 
-def test_different_pairs_are_refused(tool: ModuleType) -> None:
+def test_different_pairs_are_refused() -> None:
     a = _rows([True] * 4)
     b = _rows([True] * 4).with_columns(pl.col("j") + 1)
-    with pytest.raises(ValueError, match="only one table"):
-        tool.compare(a, b)
+    with pytest.raises(ConfigError, match="only one table"):
+        compare(a, b)
 
 
 def test_cli_prints_a_table_and_names_a_missing_file(
-    tool: ModuleType,
-    tmp_path: Path,
-    monkeypatch: pytest.MonkeyPatch,
-    capsys: pytest.CaptureFixture[str],
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     a, b, missing = (str(tmp_path / name) for name in ("a.parquet", "b.parquet", "no.parquet"))
     _rows([True, False]).write_parquet(a)
     _rows([True, True]).write_parquet(b)
-    monkeypatch.setattr(sys, "argv", ["x", a, b])
-    tool.main()
+    assert main(["eval", "compare", a, b]) == 0
     out = capsys.readouterr().out
     assert "| BALM (real) | gmld | svd | 2 | 50.0 % | 100.0 % | 0 | 1 | 1 |" in out
-    monkeypatch.setattr(sys, "argv", ["x", a, missing])
-    with pytest.raises(SystemExit, match=r"no\.parquet"):
-        tool.main()
+    assert main(["eval", "compare", a, missing]) == 2
+    err = capsys.readouterr().err
+    assert "no.parquet" in err and "--pairs-out" in err and err.count("\n") == 1
+    _rows([True]).drop("registered").write_parquet(missing)
+    assert main(["eval", "compare", a, missing]) == 2
+    assert "column is missing" in capsys.readouterr().err

@@ -1,10 +1,8 @@
-"""tools/eval_registration.py: per-pair rows agree with the summaries and are written whole."""
+"""The registration benchmark: per-pair rows agree with the summaries and are written whole."""
 
 from __future__ import annotations
 
-import importlib
 from pathlib import Path
-from types import ModuleType
 
 import numpy as np
 import polars as pl
@@ -13,16 +11,13 @@ import pytest
 from numpy.typing import NDArray
 from scipy.spatial.transform import Rotation
 
+from gmld_logs.benchmarks import real_scan_pairs
+from gmld_logs.benchmarks.registration import evaluate, evaluate_global, write_pair_rows
+from gmld_logs.benchmarks.registration_data import reorient
 from gmld_logs.stages.describe import KeyframeDescription
 from gmld_logs.tables import points_column, transforms_column
 
-TOOLS = Path(__file__).resolve().parents[1] / "tools"
-
-
-@pytest.fixture
-def tool(monkeypatch: pytest.MonkeyPatch) -> ModuleType:
-    monkeypatch.syspath_prepend(str(TOOLS))
-    return importlib.import_module("eval_registration")
+SHARED = Path(__file__).resolve().parents[2].parent / "shared"
 
 
 class _ByIndex:
@@ -68,8 +63,8 @@ def _keyframes() -> pl.DataFrame:
     return frame
 
 
-def test_rows_match_the_summary_and_round_trip(tool: ModuleType, tmp_path: Path) -> None:
-    summaries, rows = tool.evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40)
+def test_rows_match_the_summary_and_round_trip(tmp_path: Path) -> None:
+    summaries, rows = evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40)
     assert rows.height == 2 * 4  # 4 inter-session pairs (a-a is under 30 apart), 2 estimators
     assert summaries["svd"]["pairs"] == 4
     svd = rows.filter(pl.col("estimator") == "svd")
@@ -83,28 +78,28 @@ def test_rows_match_the_summary_and_round_trip(tool: ModuleType, tmp_path: Path)
     )
     assert svd["inlier_ratio"].to_list() == pytest.approx([1.0] * 4)
     assert rows.filter(pl.col("estimator") == "svd+clique")["inlier_ratio"].is_null().all()
-    tool.write_pair_rows(rows, tmp_path / "pairs.parquet")
+    write_pair_rows(rows, tmp_path / "pairs.parquet")
     assert pl.read_parquet(tmp_path / "pairs.parquet").equals(rows)
 
 
-def test_yaw_hypotheses_keep_a_yaw_blind_describer_right(tool: ModuleType) -> None:
-    _, plain = tool.evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40)
-    summaries, rows = tool.evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40, yaws=4)
+def test_yaw_hypotheses_keep_a_yaw_blind_describer_right() -> None:
+    _, plain = evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40)
+    summaries, rows = evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40, yaws=4)
     assert summaries["svd"]["recall"] == 1.0 and summaries["svd+clique"]["recall"] == 1.0
     assert rows["yaw_deg"].to_list() == [0.0] * rows.height  # every hypothesis fits: the first
     assert plain["yaw_deg"].to_list() == [0.0] * plain.height
     assert rows["te_m"].to_numpy() == pytest.approx(plain["te_m"].to_numpy(), abs=1e-4)
 
 
-def test_wrong_matches_are_rows_that_did_not_register(tool: ModuleType) -> None:
-    summaries, rows = tool.evaluate(_keyframes(), _ByIndex(scramble=True), max_pairs=10, s=40)
+def test_wrong_matches_are_rows_that_did_not_register() -> None:
+    summaries, rows = evaluate(_keyframes(), _ByIndex(scramble=True), max_pairs=10, s=40)
     svd = rows.filter(pl.col("estimator") == "svd")
     assert svd["registered"].mean() == pytest.approx(summaries["svd"]["recall"])
     assert not svd["registered"].all()
 
 
 @pytest.mark.parametrize("orientation", ["random-yaw", "true-yaw", "true-level", "true-world"])
-def test_reorient_turns_the_clouds_but_not_the_world(tool: ModuleType, orientation: str) -> None:
+def test_reorient_turns_the_clouds_but_not_the_world(orientation: str) -> None:
     from gmld_logs.model.pairs import clouds_of, transforms_of
 
     keyframes = _keyframes()
@@ -116,7 +111,7 @@ def test_reorient_turns_the_clouds_but_not_the_world(tool: ModuleType, orientati
         points=pl.Series(points_column(clouds)),
         T_world_sensor=pl.Series(transforms_column(poses)),
     )
-    turned = tool.reorient(keyframes, orientation, seed=4)
+    turned = reorient(keyframes, orientation, seed=4)
     new_poses = transforms_of(turned["T_world_sensor"])
     for T, cloud, T_new, new in zip(
         poses, clouds, new_poses, clouds_of(turned["points"]), strict=True
@@ -132,13 +127,13 @@ def test_reorient_turns_the_clouds_but_not_the_world(tool: ModuleType, orientati
             assert np.degrees(np.arccos(up[2])) == pytest.approx(12.0)
         if orientation in ("true-yaw", "true-world"):
             assert heading == pytest.approx(0.0, abs=1e-6)
-    summaries, rows = tool.evaluate(turned, _ByIndex(), max_pairs=10, s=40)
+    summaries, rows = evaluate(turned, _ByIndex(), max_pairs=10, s=40)
     assert summaries["svd"]["recall"] == 1.0
     turns = rows.filter(pl.col("estimator") == "svd")["turn_deg"].to_numpy()
     if orientation == "true-world":
         assert np.allclose(turns, 0.0, atol=1e-4)
     with pytest.raises(ValueError, match="use one of sensor"):
-        tool.reorient(keyframes, "upside-down")
+        reorient(keyframes, "upside-down")
 
 
 def _kabsch(source: NDArray[np.float32], target: NDArray[np.float32]) -> NDArray[np.float64]:
@@ -148,9 +143,9 @@ def _kabsch(source: NDArray[np.float32], target: NDArray[np.float32]) -> NDArray
     return kabsch(source.astype(np.float64), target.astype(np.float64))
 
 
-def test_global_registrations_are_rows_of_the_same_pairs(tool: ModuleType) -> None:
-    _, learned = tool.evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40)
-    summaries, rows = tool.evaluate_global(_keyframes(), _kabsch, max_pairs=10)
+def test_global_registrations_are_rows_of_the_same_pairs() -> None:
+    _, learned = evaluate(_keyframes(), _ByIndex(), max_pairs=10, s=40)
+    summaries, rows = evaluate_global(_keyframes(), _kabsch, max_pairs=10)
     assert summaries["global"]["recall"] == 1.0 and summaries["global"]["pairs"] == 4
     assert set(rows["estimator"]) == {"global"} and rows["te_m"].max() < 1e-4
     svd = learned.filter(pl.col("estimator") == "svd")
@@ -160,11 +155,11 @@ def test_global_registrations_are_rows_of_the_same_pairs(tool: ModuleType) -> No
     def fails(source: np.ndarray, target: np.ndarray) -> np.ndarray:
         return np.full((4, 4), np.nan)
 
-    summaries, rows = tool.evaluate_global(_keyframes(), fails, max_pairs=10)
+    summaries, rows = evaluate_global(_keyframes(), fails, max_pairs=10)
     assert summaries["global"]["recall"] == 0.0 and not rows["registered"].any()
 
 
-def test_given_pairs_replace_the_benchmark_pairs(tool: ModuleType) -> None:
+def test_given_pairs_replace_the_benchmark_pairs() -> None:
     from gmld_logs.model.pairs import mine_pairs, transforms_of
 
     keyframes = _keyframes()
@@ -172,23 +167,21 @@ def test_given_pairs_replace_the_benchmark_pairs(tool: ModuleType) -> None:
         transforms_of(keyframes["T_world_sensor"]), keyframes["session"], clouds=None
     ).filter((pl.col("i") == 0) & (pl.col("j") == 1))  # one intra-session pair
     for summaries, rows in (
-        tool.evaluate(keyframes, _ByIndex(), max_pairs=10, s=40, pairs=pairs),
-        tool.evaluate_global(keyframes, _kabsch, max_pairs=10, pairs=pairs),
+        evaluate(keyframes, _ByIndex(), max_pairs=10, s=40, pairs=pairs),
+        evaluate_global(keyframes, _kabsch, max_pairs=10, pairs=pairs),
     ):
         assert rows.select("i", "j").unique().rows() == [(0, 1)]
         assert all(r["recall"] == 1.0 for r in summaries.values())
 
 
-REAL = TOOLS.parent.parent / "shared" / "data" / "real_scans" / "kitti_raw_a.mcap"
+REAL = SHARED / "data" / "real_scans" / "kitti_raw_a.mcap"
 
 
 @pytest.mark.skipif(not REAL.is_file(), reason=f"{REAL} absent (the shared real recordings)")
-def test_real_recording_pairs_have_a_refined_reference(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.syspath_prepend(str(TOOLS))
-    real = importlib.import_module("real_scan_pairs")
+def test_real_recording_pairs_have_a_refined_reference() -> None:
     from gmld_logs.model.pairs import transforms_of
 
-    keyframes, pairs, dropped = real.recording_pairs(REAL, min_distance=16.0)
+    keyframes, pairs, dropped = real_scan_pairs.recording_pairs(REAL, min_distance=16.0)
     assert keyframes.height == 22 and set(keyframes["session"]) == {"kitti_raw_a"}
     assert pairs.height >= 1 and dropped == 0  # a 17 m straight drive: its two ends
     assert (pairs["distance"] >= 16.0).all() and (pairs["j"] > pairs["i"]).all()
@@ -196,5 +189,5 @@ def test_real_recording_pairs_have_a_refined_reference(monkeypatch: pytest.Monke
     odom = transforms_of(keyframes["T_world_sensor"])
     for (i, j), T_j_i in zip(pairs.select("i", "j").rows(), T, strict=True):
         T_odom = np.linalg.inv(odom[j]) @ odom[i]
-        assert np.linalg.norm(T_j_i[:3, 3] - T_odom[:3, 3]) <= real.MAX_SHIFT_M
+        assert np.linalg.norm(T_j_i[:3, 3] - T_odom[:3, 3]) <= real_scan_pairs.MAX_SHIFT_M
         assert np.linalg.norm(T_j_i[:3, 3]) > 15.0  # the car drove forward, not nowhere

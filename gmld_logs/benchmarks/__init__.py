@@ -1,0 +1,1 @@
+"""Registration benchmarks on data roots with ground truth: the pairs, the runs, comparisons."""
