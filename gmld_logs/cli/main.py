@@ -16,6 +16,7 @@ except ImportError:  # pragma: no cover - older typer on click itself
     from click.exceptions import ClickException  # type: ignore[assignment]
 
 from gmld_logs.cli import (
+    dataset_cmd,
     demo_cmd,
     eval_cmd,
     ingest_cmd,
@@ -52,6 +53,7 @@ eval_app.command("registration")(registration_cmd.registration)
 eval_app.command("compare")(registration_cmd.compare)
 app.add_typer(eval_app, name="eval")
 app.command("demo")(demo_cmd.demo)
+app.add_typer(dataset_cmd.app, name="dataset")
 
 INTERNAL_ERROR = 70
 

@@ -1,0 +1,1 @@
+"""What is made for and from training: data roots, weight export, run progress, calibration."""
