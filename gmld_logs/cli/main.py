@@ -25,6 +25,7 @@ from gmld_logs.cli import (
     model_cmd,
     registration_cmd,
     simulate_cmd,
+    weights_cmd,
 )
 from gmld_logs.cli.default_group import DefaultCommandGroup
 from gmld_logs.errors import GmldError
@@ -54,6 +55,7 @@ eval_app.command("compare")(registration_cmd.compare)
 app.add_typer(eval_app, name="eval")
 app.command("demo")(demo_cmd.demo)
 app.add_typer(dataset_cmd.app, name="dataset")
+app.add_typer(weights_cmd.app, name="weights")
 
 INTERNAL_ERROR = 70
 
