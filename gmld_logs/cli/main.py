@@ -16,6 +16,7 @@ except ImportError:  # pragma: no cover - older typer on click itself
     from click.exceptions import ClickException  # type: ignore[assignment]
 
 from gmld_logs.cli import (
+    calibrate_cmd,
     dataset_cmd,
     demo_cmd,
     eval_cmd,
@@ -56,6 +57,7 @@ app.add_typer(eval_app, name="eval")
 app.command("demo")(demo_cmd.demo)
 app.add_typer(dataset_cmd.app, name="dataset")
 app.add_typer(weights_cmd.app, name="weights")
+app.command("calibrate")(calibrate_cmd.calibrate)
 
 INTERNAL_ERROR = 70
 
