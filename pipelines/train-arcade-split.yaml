@@ -1,10 +1,10 @@
 # `gmld train --config pipelines/train-arcade-split.yaml`: pipelines/train-balm-split.yaml on
 # simulated scans: fine-tunes the shipped weights for 1,000 steps on the west of the held-out
 # arcade world and validates on its east. Data (data/val-arcade from
-# `python tools/make_training_data.py --out data/val-arcade --split val-arcade --sensor os0_128 --length 600`):
+# `gmld dataset sim --out data/val-arcade --split val-arcade --sensor os0_128 --length 600`):
 #   A=data/val-arcade/arcade-131-os0_128/sim; G="--truth $A/ground_truth/ground_truth.parquet --y-min 40 --y-max 80"
-#   python tools/make_log_training_data.py $A/session_0.mcap $A/session_1.mcap $G --x-min -100 --x-max -60 --out data/arcade131-west
-#   python tools/make_log_training_data.py $A/session_0.mcap $A/session_1.mcap $G --x-min -58 --x-max -18 --out data/arcade131-east
+#   gmld dataset logs $A/session_0.mcap $A/session_1.mcap $G --x-min -100 --x-max -60 --out data/arcade131-west
+#   gmld dataset logs $A/session_0.mcap $A/session_1.mcap $G --x-min -58 --x-max -18 --out data/arcade131-east
 train:
   model:
     voxel: 0.3

@@ -2,7 +2,7 @@
 # steps on the HDL-64E training worlds plus two `arcade` worlds (campus paths under covered
 # walkways, scanned by an OS0-128 class sensor, so with ceilings overhead), with roll and pitch
 # augmentation of up to 10 deg. Data: pipelines/train.yaml's, and
-#   python tools/make_training_data.py --out data/train-arcade --split train-arcade --sensor os0_128
+#   gmld dataset sim --out data/train-arcade --split train-arcade --sensor os0_128
 train:
   model:
     voxel: 0.3

@@ -2,8 +2,8 @@
 # 1,000 steps on the north of the real BALM courtyard and validates on its south, scans never
 # trained on. Data:
 #   B=../shared/data/balm_realworld; M="--truth $B/ground_truth.csv --truth-sessions a=session_a,b=session_b"
-#   python tools/make_log_training_data.py $B/session_a.mcap $B/session_b $M --y-min 3 --out data/balm-north
-#   python tools/make_log_training_data.py $B/session_a.mcap $B/session_b $M --y-max 1 --out data/balm-south
+#   gmld dataset logs $B/session_a.mcap $B/session_b $M --y-min 3 --out data/balm-north
+#   gmld dataset logs $B/session_a.mcap $B/session_b $M --y-max 1 --out data/balm-south
 # The BALM data may be used for testing only (../shared/data/README.md): weights trained on it
 # are never shipped or committed.
 train:

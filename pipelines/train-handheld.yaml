@@ -2,8 +2,8 @@
 # steps on the HDL-64E training worlds plus two `arcade` worlds scanned by a hand-held sensor:
 # 64 beams over a 90 deg field (os0_64), physically tilted a median 10 deg per keyframe; roll and
 # pitch augmentation of up to 10 deg. Data:
-#   python tools/make_training_data.py --out data/train
-#   python tools/make_training_data.py --out data/train-handheld --split train-arcade \
+#   gmld dataset sim --out data/train
+#   gmld dataset sim --out data/train-handheld --split train-arcade \
 #     --sensor os0_64 --sensor-tilt 10
 train:
   model:

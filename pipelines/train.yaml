@@ -1,6 +1,6 @@
 # `gmld train --config pipelines/train.yaml`: the CPU configuration (2 cores) on the simulated
-# HDL-64E training worlds. Data: `python tools/make_training_data.py --out data/train` and
-# `python tools/make_training_data.py --out data/val --split val --length 600`.
+# HDL-64E training worlds. Data: `gmld dataset sim --out data/train` and
+# `gmld dataset sim --out data/val --split val --length 600`.
 # Smaller than the paper's model: backbone width 16 (paper: 64), neighbour limits 32, training
 # clouds cropped to 40 m and at most 12k points. Learning rate 3e-4 decayed by 0.95 every 1000
 # steps (an exponential reading of the paper's schedule). Positives are keypoint patches of

@@ -42,3 +42,48 @@ def test_relative_links_resolve(doc: Path) -> None:
     targets = [m.group(1) for m in LINK.finditer(doc.read_text())]
     missing = [t for t in targets if "://" not in t and not (doc.parent / t).exists()]
     assert not missing, f"{doc.name}: links to missing files {missing}"
+
+
+PIPELINES = sorted((ROOT / "pipelines").rglob("*.yaml"))
+TOOL_PATH = re.compile(r"\btools/([\w-]+\.py)")
+CODE_SPAN = re.compile(r"`(gmld [^`]+)`")
+
+
+@pytest.mark.parametrize("doc", DOCS + PIPELINES, ids=lambda p: p.name)
+def test_named_tools_exist(doc: Path) -> None:
+    missing = sorted(
+        {n for n in TOOL_PATH.findall(doc.read_text()) if not (ROOT / "tools" / n).is_file()}
+    )
+    assert not missing, f"{doc.name}: names tools that do not exist {missing}"
+
+
+def _commands_in(text: str) -> list[list[str]]:
+    """The words of every ``gmld ...`` command in code spans and in code blocks."""
+    found = [m.group(1).split() for m in CODE_SPAN.finditer(text)]
+    block = False
+    for line in text.splitlines():
+        if line.startswith("```"):
+            block = not block
+        elif block and line.startswith("gmld "):
+            found += [part.split() for part in line.split("&&") if part.strip().startswith("gmld ")]
+    return found
+
+
+@pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
+def test_named_gmld_commands_exist(doc: Path) -> None:
+    import typer
+
+    from gmld_logs.cli.main import app
+
+    top = typer.main.get_command(app).commands  # type: ignore[attr-defined]
+    wrong = []
+    for words in _commands_in(doc.read_text()):
+        command = top.get(words[1]) if len(words) > 1 else None
+        subcommands = getattr(command, "commands", None)
+        if command is None or (
+            subcommands is not None
+            and words[1] != "eval"  # gmld eval OUT is gmld eval merge OUT
+            and (len(words) < 3 or words[2] not in subcommands)
+        ):
+            wrong.append(" ".join(words[:3]))
+    assert not wrong, f"{doc.name}: names gmld commands that do not exist {wrong}"
