@@ -12,7 +12,6 @@ Candidates: every (a_k, b_k) at 0.1 + 0.01 k plus a false (a_0, b_6) at 0.05, th
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,7 +19,6 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-import typer
 from scipy.spatial.transform import Rotation
 
 from gmld_logs.cli import main as cli_main
@@ -420,7 +418,7 @@ def test_registration(scene: Scene, result: EvalSummary) -> None:
         assert result.value(f"reg_recall{suffix}") == 1.0
         assert result.value(f"reg_te_mean{suffix}") < 0.05
         assert result.value(f"reg_re_mean{suffix}") < 0.5
-    assert 0.0 <= result.value("reg_accepted") <= 1.0
+    assert result.value("reg_accepted") == 1.0  # exact clouds of true overlaps: all pass verify
     assert result.value("reg_seconds") > 0
 
 
@@ -483,19 +481,8 @@ def test_user_errors(scene: Scene, tmp_path: Path) -> None:
         evaluate(scene.out, scene.truth, truth_format="kitti")  # type: ignore[arg-type]
 
 
-@pytest.fixture
-def cli_with_eval(monkeypatch: pytest.MonkeyPatch) -> None:
-    """``gmld`` with the eval command registered (the lead adds it to cli/main.py)."""
-    from gmld_logs.cli import eval_cmd
-
-    app = typer.Typer(add_completion=False, pretty_exceptions_enable=False)
-    app.command("eval")(eval_cmd.evaluate)
-    app.command("noop")(lambda: 0)  # a second command keeps `eval` a subcommand
-    monkeypatch.setattr(cli_main, "app", app)
-
-
-@pytest.mark.usefixtures("cli_with_eval")
 def test_cli(scene: Scene, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``gmld eval OUT`` is ``gmld eval merge OUT``: one line for a user's mistake."""
     code = cli_main.main(
         [
             "eval",
@@ -518,7 +505,7 @@ def test_cli(scene: Scene, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
     assert err.count("\n") == 1
     assert "merged_poses.parquet" in err
     code = cli_main.main(
-        ["eval", str(scene.out), "--truth", str(scene.truth), "--truth-format", "x"]
+        ["eval", "merge", str(scene.out), "--truth", str(scene.truth), "--truth-format", "x"]
     )
     assert code == 2
     assert "--truth-format x" in capsys.readouterr().err
@@ -527,14 +514,14 @@ def test_cli(scene: Scene, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -
 @pytest.mark.slow
 def test_baselines(scene: Scene) -> None:
     res = evaluate(scene.out, scene.truth, method=METHOD, max_pairs=3, baselines=True, plots=False)
-    f1 = res.value("pr_f1_max/scan_context")
-    assert 0.0 <= f1 <= 1.0
-    assert not math.isnan(res.value("pr_ap/scan_context"))
+    # noise-free clouds of one world a few metres apart: Scan Context finds every true match
+    assert res.value("pr_f1_max/scan_context") == pytest.approx(1.0)
+    assert res.value("pr_ap/scan_context") == pytest.approx(1.0)
     assert res.value("pr_queries/scan_context") == 2 * N_AB + N_C
-    assert 0.0 <= res.value("reg_recall/fpfh_ransac") <= 1.0
-    assert res.value("reg_seconds/fpfh_ransac") > 0
-    assert 0.0 <= res.value("reg_recall/kiss_matcher") <= 1.0
-    assert res.value("reg_seconds/kiss_matcher") > 0
+    for baseline in ("fpfh_ransac", "kiss_matcher"):  # and both global registrations fit them
+        assert res.value(f"reg_recall/{baseline}") == 1.0
+        assert res.value(f"reg_te_mean/{baseline}") < 0.05
+        assert res.value(f"reg_seconds/{baseline}") > 0
 
 
 def test_one_straight_session_in_the_map_has_no_ate(tmp_path: Path) -> None:

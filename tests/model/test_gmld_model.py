@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import shutil
 from pathlib import Path
 
@@ -177,8 +178,24 @@ def test_validation_reports_recall_and_inlier_ratio(data_root: Path, tmp_path: P
     assert len(heard) == 1 and again.pairs.equals(pairs.pairs)
     values = trainer.validate(pairs, limit=3)
     assert values["pairs"] == 3
-    assert 0.0 <= values["recall"] <= 1.0
-    assert 0.0 <= values["inlier_ratio"] <= 1.0
+    # the untrained network registers none of the three pairs (1-4 m apart) ...
+    assert values["recall"] == 0.0 and math.isnan(values["te_m_mean"])
+    # ... and the shipped weights, validated the same way, register all three
+    from gmld_logs.model.describer import default_weights
+
+    card = torch.load(default_weights(), map_location="cpu", weights_only=False)
+    cfg = _config(data_root, tmp_path / "shipped").model_copy(
+        update={
+            "model": ModelConfig(**card["model_config"]),
+            "init_from": default_weights(),
+            "crop_radius": card["card"]["config"]["crop_radius"],
+            "num_correspondences": card["card"]["config"]["num_correspondences"],
+        }
+    )
+    shipped = Trainer(cfg).validate(pairs, limit=3)
+    assert shipped["recall"] == 1.0
+    assert shipped["te_m_mean"] < 0.5 and shipped["re_deg_mean"] < 2.0
+    assert shipped["inlier_ratio"] > 2 * values["inlier_ratio"]
 
 
 def test_validated_steps_keep_their_weights(data_root: Path, tmp_path: Path) -> None:
