@@ -30,7 +30,7 @@ merge:
     pooling: gem  # Global descriptor: mean, gem (sign-split GeM p=3) or mean_max.
     top_k: 10  # Keyframes retrieved per keyframe and direction.
     scan_context_select: true  # Also select, per keyframe, its retrieved pair of smallest Scan Context distance (below scan_context_threshold); false: the paper's rule alone.
-    scan_context_threshold: 0.55  # Scan Context distance below which a pair can be selected by scan_context_select (tools/calibrate_scan_context.py calibrates it on training worlds); verify checks every pair selected.
+    scan_context_threshold: 0.55  # Scan Context distance below which a pair can be selected by scan_context_select (`gmld calibrate` calibrates it on training worlds); verify checks every pair selected.
     intra_session: false  # Also pairs within each session.
     min_index_gap: 50  # Intra-session pairs: keyframe indices at least this far apart.
     batch_pairs: 8  # Keyframe pairs per batched matmul.

@@ -170,7 +170,7 @@ CASES: dict[str, Case] = {
                 model=f"{ABLATIONS}/{variant}/gmld-{variant}.pt",
                 needs="`tools/bench.py run demo` and the ablation training "
                 f"(`gmld train --config pipelines/train-ablation-{variant}.yaml --steps 250`, "
-                f"then `tools/export_weights.py runs/ablation-{variant} --out "
+                f"then `gmld weights export runs/ablation-{variant} --out "
                 f"{ABLATIONS}/{variant}/gmld-{variant}.pt`)",
             )
             for variant, what in (("nokp", "without-keypoints"), ("noplane", "without-plane"))

@@ -4,10 +4,10 @@ A root is a folder holding ``work/`` (the tables of ``gmld ingest``) and one gro
 found in this order:
 
 - ``sim/ground_truth/ground_truth.parquet``: what ``gmld simulate`` writes
-  (``tools/make_training_data.py`` makes such roots);
+  (``gmld dataset sim`` makes such roots);
 - ``ground_truth.parquet`` or ``ground_truth.csv``: a user's own logs, with columns ``session,
   stamp_ns, x, y, z, qx, qy, qz, qw`` (the sensor's pose in one world frame; sessions named as
-  the ingested ones, i.e. after their logs). ``tools/make_log_training_data.py`` makes one.
+  the ingested ones, i.e. after their logs). ``gmld dataset logs`` makes one.
 
 Keyframes are matched to the nearest ground-truth stamp within ``TRUTH_TOLERANCE_NS``; keyframes
 without one are left out of the pairs.
@@ -63,8 +63,8 @@ def find_roots(paths: Sequence[Path]) -> list[Path]:
     if not roots:
         raise StageError(
             f"no data under {', '.join(map(str, paths))}: a data root is a folder with work/ and "
-            "its ground truth; make one with tools/make_training_data.py (simulated) or "
-            "tools/make_log_training_data.py (your logs)"
+            "its ground truth; make one with `gmld dataset sim` (simulated) or "
+            "`gmld dataset logs` (your logs)"
         )
     return roots
 

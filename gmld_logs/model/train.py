@@ -207,7 +207,7 @@ class Trainer:
 
     def keep_weights(self) -> Path:
         """This step's weights (no optimiser state) as ``<out>/validated/step-<step>.pt``, for
-        averaging validated steps (``tools/export_weights.py --checkpoint``)."""
+        averaging validated steps (``gmld weights export``)."""
         path = self.out / "validated" / f"step-{self.step:08d}.pt"
         state = {
             "model": self.model.state_dict(),

@@ -96,7 +96,7 @@ os0_128 = LidarSensor(
 )
 
 # The same field with half the beams (an OS0-64 class sensor, 1.43 deg apart): the real BALM
-# scans taken standing show rings 1.5 deg apart (tools/scan_rings.py; docs/model.md, session 17).
+# scans taken standing show rings 1.5 deg apart (tools/scan_rings.py).
 os0_64 = dataclasses.replace(os0_128, name="os0_64", elevations_deg=_linspace(45.0, -45.0, 64))
 
 vlp16 = LidarSensor(

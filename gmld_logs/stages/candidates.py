@@ -114,12 +114,8 @@ class CandidatesConfig(BaseModel):
 
     ``prefilter``: which keyframe pairs get the exact score. ``scan_context`` retrieves by the
     ring keys of Scan Context (Kim and Kim 2018: mean height per range ring, rotation
-    invariant) computed from the keyframe clouds; on the simulated KITTI 00 benchmark (4
-    sessions, 82 keyframe/session queries with a true match, shipped weights;
-    ``tools/eval_retrieval.py``) its top 10 held a true match for 95 % of them and the exact
-    re-ranking put one first for 32 %, against 17 % for the exhaustive search and for
-    ``global`` (whose top 10 held a true match for only 29 %): with today's weak learned
-    descriptors, the ring keys' rejection of look-alikes is what helps.
+    invariant) computed from the keyframe clouds, then ranks the retrieved pairs by the exact
+    score; ``global`` retrieves by pooled learned descriptors; ``exhaustive`` scores every pair.
 
     ``scan_context_select``: each keyframe also keeps its retrieved pair of smallest Scan Context
     distance below ``scan_context_threshold`` (``selected_by`` says which rule picked a pair).
@@ -159,8 +155,8 @@ class CandidatesConfig(BaseModel):
         0.55,
         gt=0,
         description="Scan Context distance below which a pair can be selected by "
-        "scan_context_select (tools/calibrate_scan_context.py calibrates it on training "
-        "worlds); verify checks every pair selected.",
+        "scan_context_select (`gmld calibrate` calibrates it on training worlds); verify "
+        "checks every pair selected.",
     )
     intra_session: bool = Field(False, description="Also pairs within each session.")
     min_index_gap: int = Field(
@@ -1278,21 +1274,32 @@ def run_candidates(
     sessions: Iterable[str],
     cfg: CandidatesConfig | None = None,
     progress: Progress | None = None,
+    pairs: Iterable[tuple[str, str]] | None = None,
 ) -> CandidatesSummary:
     """Write ``WORK/candidates/<a>__<b>-<method>.parquet`` for every session pair.
 
     A file whose key (descriptor model ids, keyframe ids and keypoint counts of both sessions,
     distance-relevant config) matches is reused; when only the threshold changed, its
     ``selected`` column is recomputed from the stored distances.
+
+    ``pairs``: only these session pairs (of ``sessions``; default every pair, as
+    :func:`session_pairs` lists them), e.g. one block of a distributed run.
     """
     cfg = cfg or CandidatesConfig()
     t_start = time.perf_counter()
     names = sorted(set(sessions))
+    if pairs is None:
+        chosen = session_pairs(names, cfg.intra_session)
+    else:
+        chosen = sorted({(min(a, b), max(a, b)) for a, b in pairs})
+        strangers = sorted({s for pair in chosen for s in pair} - set(names))
+        if strangers:
+            raise StageError(f"candidates: pairs of sessions {strangers} not among {names}")
+        names = sorted({s for pair in chosen for s in pair})
     metas = {name: _read_meta(work, name, cfg.method) for name in names}
-    pairs = session_pairs(names, cfg.intra_session)
     results: list[PairSummary] = []
     todo: list[tuple[str, str, Path, str]] = []
-    for a, b in pairs:
+    for a, b in chosen:
         t0 = time.perf_counter()
         path = candidates_path(work, a, b, cfg.method)
         key = _pair_key(metas[a], metas[b], cfg)
