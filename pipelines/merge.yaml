@@ -105,3 +105,12 @@ merge:
   output:
     map_voxel: 0.5  # Voxel of the merged map cloud (m).
     with_inputs: false  # Copy the input channels into merged.mcap.
+  engine:
+    name: local  # local: every stage in this process (describe.workers describes in parallel); ray: describe, candidates and verify on a Ray cluster (pip install 'gmld-logs[ray]'), consistency, optimize and export in this process.
+    address: null  # Ray cluster to join: host:port of its head, ray://host:port (Ray Client) or auto (the cluster `ray start` runs on this machine); null: start a local cluster for this merge. Every node must see the work directory at the same path.
+    cpus: null  # Local Ray cluster (address null): CPUs it uses (null: all).
+    describe_actors: null  # Ray describe actors, each holding the model once and describing one session's keyframes at a time (null: as many as the cluster's CPUs, or GPUs with describe.device cuda, allow; at most one per session).
+    describe_cpus: 1  # CPUs (torch threads) of each describe actor.
+    describe_gpus: 1.0  # GPUs of each describe actor when describe.device is cuda.
+    pairs_per_task: 8  # Most session pairs per Ray candidates or verify task (fewer when that would leave CPUs of the cluster idle).
+    task_cpus: 1  # CPUs the Ray cluster reserves for each candidates or verify task.

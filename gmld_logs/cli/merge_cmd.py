@@ -49,6 +49,16 @@ def merge(
         bool | None,
         typer.Option("--with-inputs/--no-inputs", help="Copy the input channels to merged.mcap."),
     ] = None,
+    engine: Annotated[
+        str | None,
+        typer.Option(help="Where describe, candidates and verify run: local or ray."),
+    ] = None,
+    address: Annotated[
+        str | None,
+        typer.Option(
+            help="Ray cluster to join (host:port, ray://host:port, auto); default: a local one."
+        ),
+    ] = None,
 ) -> int:
     """Merge the sessions of several logs into one map: loop closures, factor graph, outputs.
 
@@ -68,6 +78,7 @@ def merge(
             "describe": {"method": method, "model": model, "device": device},
             "optimize": {"scan_matching": scan_matching},
             "output": {"with_inputs": with_inputs},
+            "engine": {"name": engine, "address": address},
         },
     )
     console = Console(highlight=False)

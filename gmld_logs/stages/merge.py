@@ -11,7 +11,6 @@ import json
 from collections import Counter
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
-from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -23,9 +22,8 @@ from numpy.typing import NDArray
 from gmld_logs.config import package_versions
 from gmld_logs.errors import ConfigError
 from gmld_logs.ingest.session import ingest_log, session_id
-from gmld_logs.stages.candidates import run_candidates
-from gmld_logs.stages.describe import Describer, describe_session
-from gmld_logs.stages.describe_workers import DescriberSpec, DescribeWorkers
+from gmld_logs.stages.describe import Describer
+from gmld_logs.stages.engine import open_engine
 from gmld_logs.stages.export import MergedSession, write_merged_outputs
 from gmld_logs.stages.ingest_cache import is_ingested, record_ingested
 from gmld_logs.stages.merge_config import MergeConfig
@@ -38,8 +36,7 @@ from gmld_logs.stages.session_consistency import (
     loop_closure_covariance,
     with_fates,
 )
-from gmld_logs.stages.verify import REASONS, VerifySummary, run_verify, verification_path
-from gmld_logs.stages.yaw_search import describe_session_turned
+from gmld_logs.stages.verify import REASONS, VerifySummary, verification_path
 from gmld_logs.tables import (
     atomic_path,
     check_table,
@@ -76,29 +73,6 @@ class MergeSummary:
     states: dict[str, str] = field(default_factory=dict)  # session -> session_summary.state
     bent: list[str] = field(default_factory=list)  # sessions whose odometry the merge bent
     notes: list[str] = field(default_factory=list)
-
-
-def _turned_stage(
-    report: Callable[[str], Callable[[int, int], None]], session: str, count: int, h: int
-) -> Callable[[int, int], None]:
-    """The progress callback of yaw hypothesis ``h`` of ``count`` of a session's describe."""
-    return report(f"describe {session} yaw {h}/{count}")
-
-
-def describer_spec(cfg: MergeConfig) -> DescriberSpec:
-    """The describer the configuration asks for, as the describe workers build it."""
-    d = cfg.describe
-    return DescriberSpec(d.method, d.model, d.device, d.crop_radius, d.yaw_average)
-
-
-def make_describer(cfg: MergeConfig) -> Describer:
-    """The describer the configuration asks for."""
-    return describer_spec(cfg).build()
-
-
-def describe_workers(cfg: MergeConfig) -> DescribeWorkers:
-    """The pool of ``describe.workers`` processes, torch's threads shared among them."""
-    return DescribeWorkers.sharing_threads(describer_spec(cfg), cfg.describe.workers)
 
 
 def _session_names(logs: Sequence[Path]) -> list[str]:
@@ -338,12 +312,14 @@ def run_merge(
     """Merge the sessions of ``logs`` into ``out`` (work directory ``out/work``).
 
     ``describer`` replaces the one the configuration names (its ``method`` must match it).
+    Describe, candidates and verify run on the engine ``cfg.engine`` names.
     """
     if not logs:
         raise ConfigError("gmld merge: give at least one log")
     out = Path(out)
     work = out / "work"
     names = _session_names(logs)
+    engine = open_engine(cfg.engine)
     metrics = Metrics()
     reused: dict[str, list[str]] = {"ingest": [], "describe": []}
 
@@ -368,52 +344,17 @@ def run_merge(
     method = cfg.describe.method
     count = cfg.verify.yaw_hypotheses  # descriptions per keyframe: 1 plain, count - 1 turned
     with metrics.timed("describe"):
-        workers = None
-        if describer is None:
-            describer = make_describer(cfg)
-            if cfg.describe.workers > 1:
-                workers = describe_workers(cfg)
-        elif describer.method != method:
-            raise ConfigError(f"describer method {describer.method} != describe.method {method}")
-        elif cfg.describe.workers > 1:
-            raise ConfigError("describe.workers > 1 needs the describer the configuration names")
-        try:
-            for s in names:
-                new, _kept = describe_session(
-                    work,
-                    s,
-                    describer,
-                    progress=report(f"describe {s}"),
-                    batch=cfg.describe.batch,
-                    workers=workers,
-                )
-                metrics.add("describe", "described", new, "count", session=s)
-                if count > 1:  # the further headings, in this process
-                    turned, _ = describe_session_turned(
-                        work,
-                        s,
-                        describer,
-                        count,
-                        partial(_turned_stage, report, s, count),
-                    )
-                    metrics.add("describe", "described_turned", turned, "count", session=s)
-                    new += turned
-                if new == 0:
-                    reused["describe"].append(s)
-        finally:
-            if workers is not None:
-                workers.close()
+        described = engine.describe(work, names, cfg, describer, progress)
+        for s in names:
+            metrics.add("describe", "described", described[s].new, "count", session=s)
+            if count > 1:  # the further headings
+                metrics.add("describe", "described_turned", described[s].turned, "count", session=s)
+            if described[s].new + described[s].turned == 0:
+                reused["describe"].append(s)
 
     cand_cfg = cfg.candidates.model_copy(update={"method": method})
     with metrics.timed("candidates"):
-        cand = run_candidates(
-            work,
-            names,
-            cand_cfg,
-            progress=None
-            if progress is None
-            else (lambda pair, d, t: progress(f"candidates {pair}", d, t)),
-        )
+        cand = engine.candidates(work, names, cand_cfg, progress)
     metrics.add("candidates", "pairs_scored", cand.rows, "count")
     metrics.add("candidates", "selected", cand.selected, "count")
     for rule, n in cand.selected_by.items():
@@ -421,7 +362,8 @@ def run_merge(
     reused["candidates"] = [f"{a}+{b}" for a, b in cand.reused]
 
     with metrics.timed("verify"):
-        ver: VerifySummary = run_verify(work, names, cfg.verify, method, progress=report("verify"))
+        ver: VerifySummary = engine.verify(work, names, cfg.verify, method, progress)
+    engine.close()
     metrics.add("verify", "accepted", ver.accepted, "count")
     for reason, n in ver.reasons.items():
         metrics.add("verify", f"reason/{reason}", n, "count")

@@ -9,6 +9,7 @@ from pydantic import BaseModel, ConfigDict, Field, field_validator, model_valida
 
 from gmld_logs.ingest.options import IngestOptions
 from gmld_logs.stages.candidates import CandidatesConfig
+from gmld_logs.stages.engine import EngineConfig
 from gmld_logs.stages.optimize import OptimizeConfig
 from gmld_logs.stages.session_consistency import SessionConsistencyConfig
 from gmld_logs.stages.verify import VerifyConfig
@@ -89,3 +90,4 @@ class MergeConfig(BaseModel):
     consistency: SessionConsistencyConfig = Field(default_factory=SessionConsistencyConfig)
     optimize: OptimizeConfig = Field(default_factory=OptimizeConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
+    engine: EngineConfig = Field(default_factory=EngineConfig)

@@ -878,22 +878,31 @@ def run_verify(
     method: str,
     progress: Progress | None = None,
     intra_session: bool = False,
+    pairs: Iterable[tuple[str, str]] | None = None,
 ) -> VerifySummary:
     """Verify the candidates of every session pair; reuse pairs whose key is unchanged.
 
     ``intra_session``: also the pairs ``(s, s)`` (when the candidates stage made them; PCM then
     treats both ends' odometry as independent, an approximation).
+    ``pairs``: only these session pairs (of ``sessions``; ``intra_session`` is then ignored),
+    e.g. one block of a distributed run.
     """
     start = time.perf_counter()
     names = sorted(set(sessions))
-    pairs = list(combinations(names, 2))
-    if intra_session:
-        pairs = sorted(pairs + [(s, s) for s in names])
-    summary = VerifySummary(pairs=len(pairs))
+    if pairs is None:
+        chosen = list(combinations(names, 2))
+        if intra_session:
+            chosen = sorted(chosen + [(s, s) for s in names])
+    else:
+        chosen = sorted({(min(a, b), max(a, b)) for a, b in pairs})
+        strangers = sorted({s for pair in chosen for s in pair} - set(names))
+        if strangers:
+            raise StageError(f"verify: pairs of sessions {strangers} not among {names}")
+    summary = VerifySummary(pairs=len(chosen))
     reasons: Counter[str] = Counter()
     guesses: Counter[str] = Counter()
     todo: list[tuple[str, str, pa.Table, str, Path]] = []
-    for sa, sb in pairs:
+    for sa, sb in chosen:
         cpath = candidates_path(work, sa, sb, method)
         if not cpath.exists():
             raise StageError(

@@ -154,7 +154,7 @@ def test_describe_workers_need_the_configured_describer(logs: list[Path], tmp_pa
 
 
 def test_yaw_average_builds_an_averaging_describer_for_the_learned_model_only() -> None:
-    from gmld_logs.stages.merge import describer_spec, make_describer
+    from gmld_logs.stages.engine import describer_spec, make_describer
     from gmld_logs.stages.yaw_search import YawAveragedDescriber
 
     cfg = load_merge_config(ROOT / "pipelines" / "merge.yaml", {"describe": {"yaw_average": 3}})
