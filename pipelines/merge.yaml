@@ -13,6 +13,19 @@ merge:
     pose_graph: null  # g2o file with the session's pose graph.
     sigma_translation: 0.05  # Default odometry edge sigma (m) when poses carry no covariance.
     sigma_rotation_deg: 0.5  # Default odometry edge sigma (deg) when poses carry no covariance.
+    odometry: auto  # Where poses come from: auto (the pose topic; LiDAR odometry with KISS-ICP when the log has no pose source: no pose topic and no tf moving the clouds' frame), kiss-icp (LiDAR odometry, pose topics ignored) or none (a pose topic is required).
+    lidar_odometry_min_scans: 10  # LiDAR odometry: fewest usable scans; a shorter log is refused.
+    lidar_odometry_max_range: 100.0  # LiDAR odometry: points farther than this are left out (m).
+    lidar_odometry_min_range: 0.0  # LiDAR odometry: points nearer than this are left out (m).
+    lidar_odometry_voxel: null  # LiDAR odometry: KISS-ICP's map voxel (m; null: max range / 100, KISS-ICP's rule); scans are registered at 1.5 voxels.
+    lidar_odometry_min_points: 100  # LiDAR odometry: fewest points a scan keeps after KISS-ICP's voxel filter; a scan with fewer is refused.
+    lidar_odometry_min_overlap: 0.5  # LiDAR odometry: least share of a registered scan's points within one voxel of the previous scan (its correspondences); a scan with less is refused.
+    lidar_odometry_max_acceleration: 10.0  # LiDAR odometry: largest acceleration taken for real motion (m/s^2). A scan registered farther from where the velocity of the scan before puts it than this acceleration explains (plus lidar_odometry_jump_margin) is refused.
+    lidar_odometry_jump_margin: 0.3  # LiDAR odometry: registration noise allowed on top of that (m).
+    lidar_odometry_max_angular_acceleration: 200.0  # LiDAR odometry: the same for turning: largest angular acceleration taken for real motion (deg/s^2).
+    lidar_odometry_jump_margin_deg: 2.0  # LiDAR odometry: registration noise allowed in turning (deg).
+    lidar_odometry_sigma_translation: 0.05  # Sigma of a LiDAR-odometry edge (m), every edge.
+    lidar_odometry_sigma_rotation_deg: 0.5  # Sigma of a LiDAR-odometry edge (deg), every edge.
     batch_keyframes: 1  # Keyframes per Parquet row group (1: later stages read keyframes at random).
   describe:
     method: gmld  # Learned model or FPFH.
@@ -72,6 +85,7 @@ merge:
     enabled: true  # Check loop closures across sessions (else every pair's largest consistent set is accepted as it is).
     hypotheses: 3  # Consistent sets (placements) kept per session pair.
     min_support: 2  # Loop closures a placement needs to be chosen.
+    contest_support: 1  # Loop closures each of two disagreeing placements of one pair needs for the pair to count as contested (the world there repeats).
     ambiguity_ratio: 3.0  # A session is placed only when the loop closures that place it exceed those of its best competing placement this many times; else it is left unmerged as ambiguous.
     representatives: 4  # Loop closures of each placement tried in a cycle test.
     quantile: 0.99  # Chi-square quantile of cycle tests.
@@ -83,7 +97,6 @@ merge:
     gnc_probability: 0.99  # A loop closure is an inlier while its whitened error is below the chi-square quantile of this probability (6 dof).
     min_weight: 0.5  # Loop closures the robust optimisation weighs below this are rejected.
     bend_t: 0.5  # Flag a session whose relative motion between two consecutive keyframes the merge changed by more than this (m).
-    contest_support: 1  # Loop closures each of two disagreeing placements of one pair needs for the pair to count as contested (the world there repeats).
     bend_r_deg: 2.0  # The same for the rotation (deg).
     loop_kernel: huber  # Robust kernel on loop-closure factors in the final solves.
     loop_kernel_width: 3.0  # Kernel width in whitened units (sigmas).

@@ -3,7 +3,7 @@
 # Types: string, bool, int32, int64, float32, float64, list<T>, T[n] (fixed-size list).
 # Transforms are row-major 4x4 (16 values), named T_target_source. 6x6 information matrices are
 # row-major (36 values) in the tangent order [tx, ty, tz, rx, ry, rz] (rotation vector; ROS order).
-version: 5
+version: 6
 tables:
   sessions:
     description: One row per ingested log (a mapping session) and what reading it found.
@@ -12,10 +12,10 @@ tables:
       - {name: source_path, type: string, doc: Absolute path of the log.}
       - {name: format, type: string, doc: "Log format: mcap, ros2 or ros1."}
       - {name: points_topic, type: string, doc: Topic of the keyframe clouds.}
-      - {name: pose_topic, type: string, doc: Topic of the poses.}
-      - {name: pose_type, type: string, doc: Message type of the poses.}
+      - {name: pose_topic, type: string, doc: "Topic of the poses (empty: none, the poses come from LiDAR odometry)."}
+      - {name: pose_type, type: string, doc: Message type of the poses (empty with LiDAR odometry).}
       - {name: tf_topics, type: list<string>, doc: tf topics read for extrinsics.}
-      - {name: odom_frame, type: string, doc: The session's odometry frame (the poses' frame).}
+      - {name: odom_frame, type: string, doc: "The session's odometry frame (the poses' frame; lidar_odom, the sensor at its first scan, with LiDAR odometry)."}
       - {name: body_frame, type: string, doc: "Frame whose pose the pose topic gives (empty: the sensor's)."}
       - {name: sensor_frame, type: string, doc: Frame of the stored points.}
       - {name: registered_clouds, type: bool, doc: Clouds were published in the odometry frame and brought back to the sensor frame.}
@@ -29,9 +29,10 @@ tables:
       - {name: skipped_empty, type: int64, doc: Clouds with no finite point.}
       - {name: skipped_by_selection, type: int64, doc: Clouds left out by keyframe selection.}
       - {name: nonfinite_points_dropped, type: int64, doc: NaN/inf points dropped over all decoded clouds.}
-      - {name: pose_messages, type: int64, doc: Pose samples read.}
+      - {name: pose_messages, type: int64, doc: Pose samples read (with LiDAR odometry the scans it registered).}
       - {name: pose_undecodable, type: int64, doc: Pose messages that could not be decoded.}
-      - {name: edges_source, type: string, doc: "Where the pose-graph edges come from: odometry or a g2o path."}
+      - {name: pose_source, type: string, doc: "Where the keyframe poses come from: pose topic <topic>, or lidar odometry (kiss-icp) when the log has no pose source (KISS-ICP over every cloud of points_topic; ingest option odometry)."}
+      - {name: edges_source, type: string, doc: "Where the pose-graph edges come from: odometry (the pose topic), lidar odometry (kiss-icp), or a g2o path."}
       - {name: notes, type: list<string>, doc: Anything the user should know about this session.}
   keyframes:
     description: One row per keyframe, points in the sensor frame.
@@ -52,7 +53,7 @@ tables:
       - {name: to_keyframe, type: int32, doc: Keyframe the edge ends at.}
       - {name: T_from_to, type: "float64[16]", doc: Relative pose of `to` in `from`'s sensor frame.}
       - {name: information, type: "float64[36]", doc: 6x6 information matrix.}
-      - {name: source, type: string, doc: "odometry (consecutive keyframes) or g2o."}
+      - {name: source, type: string, doc: "odometry (consecutive keyframes, from the pose topic), kiss-icp (consecutive keyframes, from LiDAR odometry; information from lidar_odometry_sigma_translation / _rotation_deg) or g2o."}
   tf:
     description: Every transform read from /tf and /tf_static.
     columns:

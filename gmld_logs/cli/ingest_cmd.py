@@ -50,6 +50,13 @@ def ingest(
     pose_graph: Annotated[
         Path | None, typer.Option(help="g2o pose graph of the session (one log only).")
     ] = None,
+    odometry: Annotated[
+        str | None,
+        typer.Option(
+            help="Poses: auto (the pose topic; KISS-ICP LiDAR odometry when the log has no "
+            "pose source; the default), kiss-icp (LiDAR odometry, pose topics ignored) or none."
+        ),
+    ] = None,
     config: Annotated[
         Path | None,
         typer.Option(help="Stage configuration (pipelines/ingest.yaml); flags given win."),
@@ -74,6 +81,7 @@ def ingest(
         "keyframe_distance": keyframe_distance,
         "keyframe_angle": keyframe_angle,
         "pose_graph": pose_graph,
+        "odometry": odometry,
     }
     given = {k: v for k, v in flags.items() if v is not None}
     from_file = read_section(config, "ingest") if config is not None else {}
@@ -82,6 +90,8 @@ def ingest(
     except ValidationError as err:
         first = err.errors()[0]
         field = str(first["loc"][0]) if first["loc"] else ""
+        if not field:  # options that exclude each other
+            raise ConfigError(str(first["msg"]).removeprefix("Value error, ")) from err
         if field not in given and config is not None:
             raise ConfigError(validation_message(err, f"{config} [ingest]")) from err
         flag = FLAGS.get(field, "--" + field.replace("_", "-"))
@@ -109,7 +119,10 @@ def ingest(
             def step(done: int, total: int, task: TaskID = task) -> None:
                 bar.update(task, completed=done, total=total or None)
 
-            results.append(ingest_log(path, out, options, progress=step))
+            def say(line: str) -> None:
+                bar.console.print(line, markup=False, soft_wrap=True)
+
+            results.append(ingest_log(path, out, options, progress=step, announce=say))
     table = Table(title=f"ingested into {out}", header_style="bold", box=box.SIMPLE)
     table.add_column("session", no_wrap=True)
     table.add_column("fmt", no_wrap=True)

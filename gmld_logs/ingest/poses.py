@@ -30,7 +30,10 @@ class PoseReading:
 def read_poses(
     source: LogSource, messages: Iterable[RawMessage], pose_topic: str, pose_type: str
 ) -> PoseReading:
-    """Poses and tf from ``messages`` (the pose topic and tf topics of ``source``)."""
+    """Poses and tf from ``messages`` (the pose topic and tf topics of ``source``).
+
+    An empty ``pose_topic`` reads tf only and gives an empty track (LiDAR odometry fills it).
+    """
     samples: list[tuple[int, str, str, NDArray[np.float64], NDArray[np.float64] | None]] = []
     transforms: list[TransformRecord] = []
     bad, first_error = 0, ""
@@ -57,6 +60,9 @@ def read_poses(
             first_error = first_error or f"{raw.topic} at {raw.log_time_ns}: {err}"
     if pose_type == "nav_msgs/msg/Path":
         samples = last_path
+    if not pose_topic:
+        empty = PoseTrack("", "", "", "", np.zeros(0, np.int64), np.zeros((0, 4, 4)))
+        return PoseReading(empty, transforms, bad, first_error)
     if not samples:
         raise LogContentError(
             f"{source.path}: pose topic {pose_topic} has no decodable pose; "

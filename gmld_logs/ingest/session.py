@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import json
 from collections.abc import Callable, Iterable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +16,7 @@ from gmld_logs import __version__
 from gmld_logs.errors import LogContentError
 from gmld_logs.geometry.se3 import inverse, rotation_angle, transform_points
 from gmld_logs.ingest.edges import default_information, g2o_edges, odometry_edges
+from gmld_logs.ingest.lidar_odometry import KISS_ICP, Announce, lidar_odometry
 from gmld_logs.ingest.options import IngestOptions
 from gmld_logs.ingest.poses import EXACT, NO_POSE, PoseReading, pose_at, read_poses
 from gmld_logs.ingest.topics import TopicSelection, select_topics
@@ -299,8 +300,13 @@ def ingest_log(
     options: IngestOptions | None = None,
     progress: Progress | None = None,
     session: str | None = None,
+    announce: Announce | None = None,
 ) -> SessionResult:
-    """Ingest one log into ``work``; every table of the session is written atomically."""
+    """Ingest one log into ``work``; every table of the session is written atomically.
+
+    A log without a pose source gets its poses from LiDAR odometry (``options.odometry``);
+    ``announce`` is told so in one line before it runs.
+    """
     options = options or IngestOptions()
     path = Path(path)
     session = session or session_id(path.absolute())
@@ -308,12 +314,28 @@ def ingest_log(
         info = source.info()
         if info.message_count == 0:
             raise LogContentError(f"{path}: the log holds no messages; nothing to ingest")
-        topics = select_topics(info, options.points_topic, options.pose_topic)
+        topics = select_topics(info, options.points_topic, options.pose_topic, options.odometry)
         buffer = CloudBuffer(topics.points_topic)
-        first_pass = source.messages([topics.pose_topic, *topics.tf_topics, topics.points_topic])
+        pose = [topics.pose_topic] if topics.pose_topic else []
+        first_pass = source.messages([*pose, *topics.tf_topics, topics.points_topic])
         reading = read_poses(
             source, buffer.keep_clouds(first_pass), topics.pose_topic, topics.pose_type
         )
+        odometry_notes: list[str] = []
+        if not topics.pose_topic:  # no pose source: LiDAR odometry over every cloud
+            cloud_topic = info.topic(topics.points_topic)
+            run = lidar_odometry(
+                source,
+                buffer.clouds(source),
+                topics.points_topic,
+                cloud_topic.count if cloud_topic else 0,
+                reading.transforms,
+                options,
+                announce,
+                progress,
+            )
+            reading = replace(reading, track=run.track)
+            odometry_notes = [run.summary(), *run.notes]
         frames = _frames(reading, options)
         writer = TableWriter("keyframes", _partial_path(work, "keyframes", session))
         try:
@@ -335,8 +357,9 @@ def ingest_log(
     try:
         if counts.keyframes == 0:
             raise LogContentError(_no_keyframes_message(path, topics, counts))
-        notes = _notes(reading, frames, counts)
-        n_edges = _write_edges(path, work, session, options, T_odom_sensor, covs, notes)
+        notes = [*odometry_notes, *_notes(reading, frames, counts)]
+        lidar = not topics.pose_topic
+        n_edges = _write_edges(path, work, session, options, T_odom_sensor, covs, notes, lidar)
         _write_tf(work, session, reading)
         _write_session(
             work,
@@ -396,11 +419,23 @@ def _write_edges(
     T_odom_sensor: NDArray[np.float64],
     covs: list[NDArray[np.float64] | None],
     notes: list[str],
+    lidar: bool = False,
 ) -> int:
     n = len(T_odom_sensor)
     if options.pose_graph is not None:
         src, dst, T, info = g2o_edges(options.pose_graph, n)
         source = "g2o"
+    elif lidar:  # LiDAR odometry: no covariance, the stated sigma on every edge
+        sigmas = (
+            options.lidar_odometry_sigma_translation,
+            options.lidar_odometry_sigma_rotation_deg,
+        )
+        T, info, _ = odometry_edges(T_odom_sensor, [None] * n, default_information(*sigmas))
+        src = np.arange(max(n - 1, 0))
+        dst = src + 1
+        source = "kiss-icp"
+        if len(T):
+            notes.append(f"LiDAR-odometry edges: sigma {sigmas[0]:g} m, {sigmas[1]:g} deg")
     else:
         default = default_information(options.sigma_translation, options.sigma_rotation_deg)
         T, info, from_cov = odometry_edges(T_odom_sensor, covs, default)
@@ -457,6 +492,7 @@ def _write_session(
     notes: list[str],
 ) -> None:
     T_body_sensor = next((T for s, T in frames.resolved.values() if s == sensor), np.eye(4))
+    edges_source = "odometry" if topics.pose_topic else KISS_ICP
     row: dict[str, Any] = {
         "session": session,
         "source_path": str(path),
@@ -481,7 +517,8 @@ def _write_session(
         "nonfinite_points_dropped": counts.nonfinite_points_dropped,
         "pose_messages": len(reading.track.stamps_ns) + reading.track.n_duplicates,
         "pose_undecodable": reading.pose_undecodable,
-        "edges_source": str(options.pose_graph) if options.pose_graph else "odometry",
+        "pose_source": f"pose topic {topics.pose_topic}" if topics.pose_topic else KISS_ICP,
+        "edges_source": str(options.pose_graph) if options.pose_graph else edges_source,
         "notes": notes,
     }
     table = pa.Table.from_pylist([row])

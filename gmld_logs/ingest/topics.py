@@ -14,7 +14,7 @@ class TopicSelection:
     """The topics ingest reads."""
 
     points_topic: str
-    pose_topic: str
+    pose_topic: str  # empty: no pose topic (LiDAR odometry gives the poses)
     pose_type: str
     tf_topics: tuple[str, ...]
 
@@ -46,9 +46,17 @@ def _pick(
 
 
 def select_topics(
-    info: LogInfo, points_topic: str | None = None, pose_topic: str | None = None
+    info: LogInfo,
+    points_topic: str | None = None,
+    pose_topic: str | None = None,
+    odometry: str = "none",
 ) -> TopicSelection:
-    """Auto-detect (the topic of each needed type with most messages) or check the given topics."""
+    """Auto-detect (the topic of each needed type with most messages) or check the given topics.
+
+    ``odometry`` (``IngestOptions.odometry``): ``none`` needs a pose topic; ``auto`` gives an
+    empty ``pose_topic`` when the log has no pose messages (ingest then runs LiDAR odometry);
+    ``kiss-icp`` always gives an empty one.
+    """
     clouds = _pick(
         info,
         (CLOUD_TYPE,),
@@ -57,13 +65,17 @@ def select_topics(
         "--points-topic",
         "gmld needs keyframe or scan clouds",
     )
+    tf_topics = tuple(t.name for t in info.topics if t.msgtype in TF_TYPES and t.count > 0)
+    has_poses = any(t.msgtype in POSE_TYPES and t.count > 0 for t in info.topics)
+    if odometry == "kiss-icp" or (odometry == "auto" and pose_topic is None and not has_poses):
+        return TopicSelection(clouds.name, "", "", tf_topics)
     poses = _pick(
         info,
         POSE_TYPES,
         pose_topic,
         "pose (Odometry, PoseStamped, PoseWithCovarianceStamped, Path)",
         "--pose-topic",
-        "clouds without poses cannot be placed; record odometry or keyframe poses",
+        "clouds without poses cannot be placed by a pose topic; record odometry or keyframe "
+        "poses, or let ingest run LiDAR odometry on the clouds (--odometry auto, the default)",
     )
-    tf_topics = tuple(t.name for t in info.topics if t.msgtype in TF_TYPES and t.count > 0)
     return TopicSelection(clouds.name, poses.name, poses.msgtype, tf_topics)

@@ -172,3 +172,17 @@ def odom_log(rng: np.random.Generator, n: int = 8, points: int = 150) -> OdomLog
         intens.append(inten)
         b.cloud("/lidar/points", xyz, s, "lidar", intensity=inten)
     return OdomLog(stamps, T, clouds, intens, covs, b)
+
+
+def clouds_only(
+    log: Path, out: Path, topic: str = "/lidar/points", keep: slice = slice(None)
+) -> Path:
+    """A copy of ``log`` (any format) holding only the clouds of ``topic`` (``keep`` of them): a
+    raw recording, without odometry and tf. Written as bare MCAP to ``out``."""
+    from gmld_logs.io.formats import open_log
+
+    with open_log(log) as source, LogWriter(out, "mcap") as writer:
+        raws = list(source.messages([topic]))[keep]
+        for raw in raws:
+            writer.write(topic, PC2, source.decode(raw), raw.log_time_ns)
+    return out

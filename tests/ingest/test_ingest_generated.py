@@ -616,7 +616,11 @@ def test_no_pose_topic(tmp_path: Path) -> None:
     b.static_tf(T0)
     b.cloud("/points", cloud(np.random.default_rng(15), 10)[0], T0, "lidar")
     with pytest.raises(LogContentError, match=r"no pose .*messages"):
-        _ingest(tmp_path, b)
+        _ingest(tmp_path, b, odometry="none")
+    # by default a log without poses gets LiDAR odometry, which one cloud cannot give
+    (tmp_path / "default").mkdir()
+    with pytest.raises(LogContentError, match=r"/points: 1 scans, too few for LiDAR odometry"):
+        _ingest(tmp_path / "default", b)
 
 
 def test_no_cloud_topic(tmp_path: Path) -> None:
