@@ -84,7 +84,11 @@ def merge(
     console = Console(highlight=False)
     with progress_bar(console) as bar:
         report = labelled_reporter(bar)
-        summary = run_merge(logs, out, cfg, progress=report)
+
+        def say(line: str) -> None:
+            bar.console.print(line, markup=False, soft_wrap=True)
+
+        summary = run_merge(logs, out, cfg, progress=report, announce=say)
     print_merge_summary(console, summary, out)
     return 0
 

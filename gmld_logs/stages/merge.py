@@ -308,10 +308,12 @@ def run_merge(
     progress: Progress | None = None,
     overwrite: bool = True,
     describer: Describer | None = None,
+    announce: Callable[[str], None] | None = None,
 ) -> MergeSummary:
     """Merge the sessions of ``logs`` into ``out`` (work directory ``out/work``).
 
-    ``describer`` replaces the one the configuration names (its ``method`` must match it).
+    ``describer`` replaces the one the configuration names (its ``method`` must match it);
+    ``announce`` is told in one line when a session's poses come from LiDAR odometry.
     Describe, candidates and verify run on the engine ``cfg.engine`` names.
     """
     if not logs:
@@ -335,7 +337,14 @@ def run_merge(
             if is_ingested(work, name, Path(log), cfg.ingest):
                 reused["ingest"].append(name)
                 continue
-            ingest_log(Path(log), work, cfg.ingest, progress=report(f"ingest {name}"), session=name)
+            ingest_log(
+                Path(log),
+                work,
+                cfg.ingest,
+                progress=report(f"ingest {name}"),
+                session=name,
+                announce=announce,
+            )
             record_ingested(work, name, Path(log))
     keyframes = {s: len(_stamps(work, s)) for s in names}
     for s, n in keyframes.items():
