@@ -81,7 +81,7 @@ def test_log_root_errors_leave_nothing_behind(tmp_path: Path) -> None:
 
 
 def test_roots_and_truth_files(tmp_path: Path) -> None:
-    with pytest.raises(StageError, match="make_log_training_data"):
+    with pytest.raises(StageError, match="gmld dataset logs"):
         find_roots([tmp_path])
     for name in ("b", "a"):
         (tmp_path / name / "work").mkdir(parents=True)
