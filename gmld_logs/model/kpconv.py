@@ -187,7 +187,7 @@ class KPConv(nn.Module):
                     f"correlation of {len(correlation.start) - 1} queries; "
                     f"{query_points.shape[0]} given"
                 )
-            sums = kernel_sums(correlation, support_feats.numpy())
+            sums = kernel_sums(correlation, support_feats.detach().numpy())
             flat = torch.from_numpy(sums).view(len(sums), self.kernel_size * self.in_channels)
             return self._normalised(
                 flat @ self.weights.view(-1, self.out_channels), neighbor_idx, n_support

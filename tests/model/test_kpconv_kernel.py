@@ -67,6 +67,11 @@ def test_fused_kpconv_is_for_no_grad_float32_cpu_only(pyramid: Pyramid) -> None:
     with torch.no_grad():
         assert not conv.fusable(feats.double())
         assert conv.fusable(feats)
+        leaf = feats.clone().requires_grad_(True)  # a leaf that asks for gradients: no matter
+        torch.testing.assert_close(
+            conv(pyramid.points[0], pyramid.points[0], leaf, pyramid.neighbors[0]),
+            conv(pyramid.points[0], pyramid.points[0], feats, pyramid.neighbors[0]),
+        )
 
 
 def test_kernel_sums_skip_padding_and_far_kernel_points() -> None:
