@@ -38,6 +38,7 @@ from torch import nn
 from torch.nn import functional
 from torch.utils.checkpoint import checkpoint
 
+from gmld_logs.model.attention_kernel import geometric_logits
 from gmld_logs.model.embedding_kernel import (
     EUCLIDEAN,
     MAHALANOBIS,
@@ -750,19 +751,27 @@ class GeometricSelfAttention(nn.Module):
     """Self-attention with the geometric embedding in the keys, then a feed-forward block.
 
     ``a_ij = softmax_j(q_i . (k_j + W_E e_ij) / sqrt(d_head))`` per head, ``o_i = sum_j a_ij v_j``;
-    ``x = LN(x + W_O o)``, ``x = LN(x + FFN(x))`` (post-norm, as GeoTransformer).
+    ``x = LN(x + W_O o)``, ``x = LN(x + FFN(x))`` (post-norm, as GeoTransformer). Without
+    gradients on float32 CPU tensors the geometric logits come from a numba kernel
+    (:mod:`gmld_logs.model.attention_kernel`; ``fused=False``: torch's batched product).
 
     Shape:
         forward(feats (Ns, dim), embedding (Ns, Ns, embed_dim)) -> (Ns, dim).
     """
 
     def __init__(
-        self, dim: int, heads: int, embed_dim: int | None = None, ffn_mult: int = 2
+        self,
+        dim: int,
+        heads: int,
+        embed_dim: int | None = None,
+        ffn_mult: int = 2,
+        fused: bool = True,
     ) -> None:
         super().__init__()
         if dim % heads:
             raise ValueError(f"dim={dim} is not divisible by heads={heads}")
         self.dim, self.heads, self.embed_dim = dim, heads, embed_dim or dim
+        self.fused = fused  # no-grad float32 CPU calls: geometric logits by a numba kernel
         self.q, self.k, self.v = nn.Linear(dim, dim), nn.Linear(dim, dim), nn.Linear(dim, dim)
         # a bias on W_E e_ij would add q_i . b, constant over j: cancelled by the softmax
         self.w_e = nn.Linear(self.embed_dim, dim, bias=False)
@@ -787,10 +796,21 @@ class GeometricSelfAttention(nn.Module):
         qe = torch.einsum("ihd,hde->ihe", q, self.w_e.weight.view(h, dh, self.embed_dim))
         q = q.transpose(0, 1)  # (h, Ns, dh)
         rows = max(1, _ATTENTION_BLOCK // (h * n))
+        fused = (
+            self.fused
+            and not torch.is_grad_enabled()
+            and embedding.device.type == "cpu"
+            and embedding.dtype == qe.dtype == torch.float32
+        )
         parts = []
         for r0 in range(0, n, rows):  # blocks of query rows: the (h, rows, Ns) logits stay small
             r1 = min(n, r0 + rows)
-            logits = torch.bmm(qe[r0:r1], embedding[r0:r1].transpose(1, 2))  # (rows, h, Ns)
+            if fused:  # (rows, h, Ns)
+                logits = torch.from_numpy(
+                    geometric_logits(qe.detach().numpy(), embedding.detach().numpy(), r0, r1)
+                )
+            else:
+                logits = torch.bmm(qe[r0:r1], embedding[r0:r1].transpose(1, 2))
             # q_i . k_j added in place through the (h, rows, Ns) view, so no (h, rows, Ns) copy
             # of the geometric logits; the softmax runs on the contiguous (rows, h, Ns) block
             logits.transpose(0, 1).baddbmm_(q[:, r0:r1], k)
