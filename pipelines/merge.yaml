@@ -30,7 +30,7 @@ merge:
   describe:
     method: gmld  # Learned model or FPFH.
     model: null  # Weights file (default: the shipped weights).
-    device: cpu  # cpu or cuda.
+    device: cpu  # auto, cpu, cuda or cuda:N.
     batch: 1  # Keyframes prepared (voxelised, neighbour pyramid built) ahead of the model by as many threads; 1: one at a time.
     workers: 1  # Processes describing keyframes at once on the CPU, each with its share of torch's threads (1: the stage's own process with all of them). Each worker loads its own copy of the model before its first keyframe.
     crop_radius: training  # Describe only the points within this distance of the sensor (m); training: the radius the weights were trained with (crop_radius in the weights' card; 40 m for the shipped ones); null: all points.

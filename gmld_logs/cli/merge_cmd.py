@@ -40,7 +40,7 @@ def merge(
     ] = None,
     method: Annotated[str | None, typer.Option(help="Descriptors: gmld or fpfh.")] = None,
     model: Annotated[Path | None, typer.Option(help="Weights file (default: shipped).")] = None,
-    device: Annotated[str | None, typer.Option(help="cpu or cuda.")] = None,
+    device: Annotated[str | None, typer.Option(help="auto, cpu, cuda or cuda:N.")] = None,
     scan_matching: Annotated[
         bool | None,
         typer.Option("--scan-matching/--no-scan-matching", help="Scan-matching cost factors."),

@@ -20,7 +20,7 @@ def train(
     steps: Annotated[
         int | None, typer.Option(help="Train this many more steps, then stop.")
     ] = None,
-    device: Annotated[str | None, typer.Option(help="cpu or cuda.")] = None,
+    device: Annotated[str | None, typer.Option(help="auto, cpu, cuda or cuda:N.")] = None,
 ) -> int:
     """Train the descriptor model; resumes exactly from the run's checkpoint when it has one.
 
@@ -67,7 +67,7 @@ def describe(
     work: Annotated[Path, typer.Argument(help="Work directory written by gmld ingest.")],
     method: Annotated[str, typer.Option(help="gmld (learned) or fpfh (classical).")] = "gmld",
     model: Annotated[Path | None, typer.Option(help="Weights file (default: shipped).")] = None,
-    device: Annotated[str, typer.Option(help="cpu or cuda.")] = "cpu",
+    device: Annotated[str, typer.Option(help="auto, cpu, cuda or cuda:N.")] = "cpu",
     crop_radius: Annotated[
         str,
         typer.Option(

@@ -22,7 +22,7 @@ class DescribeConfig(BaseModel):
 
     method: Literal["gmld", "fpfh"] = Field("gmld", description="Learned model or FPFH.")
     model: Path | None = Field(None, description="Weights file (default: the shipped weights).")
-    device: str = Field("cpu", description="cpu or cuda.")
+    device: str = Field("cpu", description="auto, cpu, cuda or cuda:N.")
     batch: int = Field(
         1,
         ge=1,
