@@ -440,17 +440,12 @@ def _repeating_region(
     session placed at a whole number of periods from where it is agrees with every other
     placement made the same way, so no cycle can refute it; in a region where repetition has
     been seen, placements are therefore not trusted at all."""
-    adj: dict[str, set[str]] = {}
-    for h in hyps:
-        if h.support >= cfg.min_support:
-            a, b = h.pair
-            adj.setdefault(a, set()).add(b)
-            adj.setdefault(b, set()).add(a)
+    graph = _Graph(hyps, [k for k, h in enumerate(hyps) if h.support >= cfg.min_support])
     region = set(aliased)
     frontier = list(aliased)
     while frontier:
         s = frontier.pop()
-        for t in adj.get(s, ()):
+        for t in (hyps[h].other(s) for h in graph.adj.get(s, [])):
             if t not in region:
                 region.add(t)
                 frontier.append(t)
